@@ -1,0 +1,4 @@
+enabled: false
+tracking_uri: ${paths.tracking_uri}
+experiment_name: synloc-exp
+run_name: null

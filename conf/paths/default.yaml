@@ -1,0 +1,8 @@
+# Every path of a run. `root` is the project root found from the installed package (or SYNLOC_EXP_ROOT),
+# never the working directory, so runs resolve the same from anywhere.
+root: ${synloc_root:}
+data_dir: ${.root}/data
+cache_dir: ${.root}/cache
+outputs_dir: ${.root}/outputs
+output_dir: ${hydra:runtime.output_dir}
+tracking_uri: ${synloc_tracking_uri:${.root}}

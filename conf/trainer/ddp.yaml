@@ -1,0 +1,7 @@
+# Multi-GPU on one node. Lightning re-launches the script per rank and passes hydra.run.dir to them.
+defaults: [default]
+accelerator: gpu
+devices: -1
+strategy: ddp
+sync_batchnorm: true
+precision: 16-mixed

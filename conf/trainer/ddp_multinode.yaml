@@ -1,0 +1,4 @@
+# Multi-node DDP (e.g. SLURM: one task per GPU; Lightning reads the SLURM environment).
+defaults: [ddp]
+devices: 4
+num_nodes: 2
