@@ -1,0 +1,68 @@
+"""CSPNeXt: shapes per preset, mmdet key layout, freezing."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from synloc_exp.models.cspnext import PRESETS, CSPNeXt
+
+
+@pytest.mark.parametrize("size", sorted(PRESETS))
+def test_output_shapes_per_preset(size):
+    net = CSPNeXt.from_preset(size).eval()
+    widen = PRESETS[size][1]
+    with torch.no_grad():
+        outs = net(torch.zeros(2, 3, 64, 96))
+    assert net.out_channels == [int(c * widen) for c in (256, 512, 1024)]
+    assert [tuple(o.shape) for o in outs] == [
+        (2, c, 64 // s, 96 // s) for c, s in zip(net.out_channels, (8, 16, 32), strict=True)
+    ]
+
+
+def test_x_preset_matches_rtmpose_x_layout():
+    net = CSPNeXt.from_preset("x", out_indices=(4,))
+    assert net.out_channels == [1280]
+    assert [net.stem[i].conv.out_channels for i in range(3)] == [40, 40, 80]
+    assert [len(getattr(net, f"stage{i}")[-1].blocks) for i in range(1, 5)] == [4, 8, 8, 4]
+    keys = set(net.state_dict())
+    # Names as in an mmpose RTMPose-X checkpoint, after stripping "backbone.".
+    for key in [
+        "stem.0.conv.weight",
+        "stem.2.bn.running_var",
+        "stage1.0.conv.weight",
+        "stage1.1.main_conv.conv.weight",
+        "stage1.1.short_conv.bn.weight",
+        "stage1.1.final_conv.conv.weight",
+        "stage1.1.blocks.0.conv1.conv.weight",
+        "stage1.1.blocks.0.conv2.depthwise_conv.conv.weight",
+        "stage1.1.blocks.0.conv2.pointwise_conv.bn.bias",
+        "stage1.1.attention.fc.weight",
+        "stage1.1.attention.fc.bias",
+        "stage4.1.conv1.conv.weight",
+        "stage4.1.conv2.conv.weight",
+        "stage4.2.blocks.3.conv2.pointwise_conv.conv.weight",
+    ]:
+        assert key in keys, key
+    assert tuple(net.state_dict()["stage4.1.conv2.conv.weight"].shape) == (1280, 2560, 1, 1)
+
+
+def test_last_stage_has_no_identity_and_others_do():
+    net = CSPNeXt.from_preset("t")
+    assert net.stage1[-1].blocks[0].add_identity
+    assert not net.stage4[-1].blocks[0].add_identity
+
+
+def test_frozen_stages_and_norm_eval():
+    net = CSPNeXt.from_preset("t", frozen_stages=1, norm_eval=True).train()
+    assert not any(p.requires_grad for p in net.stem.parameters())
+    assert not any(p.requires_grad for p in net.stage1.parameters())
+    assert all(p.requires_grad for p in net.stage2.parameters())
+    assert not net.stage3[0].bn.training
+
+
+def test_bad_arguments_raise():
+    with pytest.raises(ValueError, match="arch"):
+        CSPNeXt(arch="P7")
+    with pytest.raises(ValueError, match="out_indices"):
+        CSPNeXt(out_indices=(5,))
