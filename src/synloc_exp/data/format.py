@@ -73,11 +73,7 @@ def _check_image(image: Mapping, source: str, index: int) -> None:
         if not isinstance(image[field], int) or image[field] <= 0:
             raise _fail(source, where, field, "a positive integer", image[field])
     camera = image["camera_matrix"]
-    if (
-        not isinstance(camera, list)
-        or len(camera) != 3
-        or not all(_finite_numbers(row, 4) for row in camera)
-    ):
+    if not isinstance(camera, list) or len(camera) != 3 or not all(_finite_numbers(row, 4) for row in camera):
         shape = np.shape(camera) if isinstance(camera, list) else type(camera).__name__
         raise _fail(source, where, "camera_matrix", "a 3x4 matrix of finite numbers", shape)
     for field in ("dist_poly", "undist_poly"):
@@ -100,13 +96,16 @@ def _check_annotation(ann: Mapping, images: Mapping[int, Mapping], source: str, 
     if w < 0 or h < 0 or x < -tolerance or y < -tolerance:
         raise _fail(source, where, "bbox", "a non-negative box inside the image", ann["bbox"])
     if x + w > image["width"] + tolerance or y + h > image["height"] + tolerance:
-        raise _fail(
-            source, where, "bbox", f"a box inside the {image['width']}x{image['height']} image", ann["bbox"]
-        )
+        raise _fail(source, where, "bbox", f"a box inside the {image['width']}x{image['height']} image", ann["bbox"])
     if "area" in ann:
         _check_numbers([ann["area"]], 1, source, where, "area", "a finite number")
     _check_numbers(
-        ann["keypoints"], 3 * NUM_KEYPOINTS, source, where, "keypoints", f"{NUM_KEYPOINTS} x [u, v, visibility]"
+        ann["keypoints"],
+        3 * NUM_KEYPOINTS,
+        source,
+        where,
+        "keypoints",
+        f"{NUM_KEYPOINTS} x [u, v, visibility]",
     )
     _check_numbers(ann["position_on_pitch"], 2, source, where, "position_on_pitch", "[x, y] in metres")
     if "keypoints_3d" in ann:
@@ -128,14 +127,18 @@ def normalize_annotations(data: Mapping, source: str = "<annotations>") -> dict:
             try:
                 ann["keypoints"] = flatten_keypoints(ann["keypoints"])
             except (KeyError, TypeError, ValueError) as err:
-                raise _fail(source, where, "keypoints", "nested [[u, v, s], [u, v, s]] or flat", ann["keypoints"]) from err
+                raise _fail(
+                    source, where, "keypoints", "nested [[u, v, s], [u, v, s]] or flat", ann["keypoints"]
+                ) from err
         ann.setdefault("iscrowd", 0)
     out.setdefault("categories", copy.deepcopy(CATEGORIES))
     return out
 
 
 def validate_annotations(
-    data: Mapping, source: str = "<annotations>", image_dir: str | os.PathLike | None = None,
+    data: Mapping,
+    source: str = "<annotations>",
+    image_dir: str | os.PathLike | None = None,
     check_images: bool = False,
 ) -> None:
     """Raise :class:`SynLocFormatError` naming the file, the entry and the field of the first problem.
@@ -180,7 +183,10 @@ def check_image_file(path: Path, image: Mapping, source: str, index: int) -> Non
     size = image_size(path)
     if size != (image["width"], image["height"]):
         raise _fail(
-            source, where, "width/height", f"the size of {path} ({size[0]}x{size[1]})",
+            source,
+            where,
+            "width/height",
+            f"the size of {path} ({size[0]}x{size[1]})",
             f"{image['width']}x{image['height']}",
         )
 

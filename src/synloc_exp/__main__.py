@@ -1,0 +1,36 @@
+"""``python -m synloc_exp [task=NAME | +experiment=NAME] [overrides]``: the one entry point.
+
+compose (Hydra) -> open the MLflow run (resolved config as params and artifact, git commit, tags) ->
+call the task's plain function ``fn(cfg, tracker) -> metrics`` -> log the metrics. A failure marks the
+run FAILED with the error before re-raising; the output folder is printed either way.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+import hydra
+from omegaconf import DictConfig
+
+from synloc_exp.config import register_resolvers
+from synloc_exp.paths import config_dir
+from synloc_exp.runner import run_task
+
+log = logging.getLogger("synloc_exp")
+
+
+@hydra.main(config_path=str(config_dir()), config_name="config", version_base="1.3")
+def _hydra_main(cfg: DictConfig) -> float | None:
+    metrics = run_task(cfg)
+    objective = cfg.get("objective")
+    return metrics.get(objective) if objective else None
+
+
+def main() -> None:
+    register_resolvers()
+    _hydra_main()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

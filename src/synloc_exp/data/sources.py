@@ -1,0 +1,50 @@
+"""From the ``data`` config node to a dataset root and its splits (synthetic, released 4K, full-HD)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from synloc_exp.data.dataset import SynLocDataset, check_layout, dataset_fingerprint
+from synloc_exp.data.format import annotation_path, image_size
+from synloc_exp.io import read_json
+
+
+def data_root(cfg: DictConfig, splits=None) -> Path:
+    """The root holding ``annotations/`` and the split folders; generates the synthetic benchmark on first use.
+
+    For released data the layout is checked before any work, naming what is missing and how to get it.
+    """
+    data = cfg.data
+    if data.name == "synthetic":
+        from synloc_exp.data.synthetic import ensure_dataset
+
+        return Path(ensure_dataset(OmegaConf.to_container(data, resolve=True), cfg.paths.data_dir))
+    root = Path(data.root)
+    check_layout(root, list(splits or data.splits), images_root=data.get("images_root"))
+    return root
+
+
+def resolve_scale(root: Path, split: str, scale, images_root=None) -> float:
+    """``scale: auto`` -> actual image width over declared width, read from the first image's header."""
+    if scale != "auto":
+        return float(scale)
+    images = read_json(annotation_path(root, split))["images"]
+    if not images:
+        return 1.0
+    first = min(images, key=lambda im: im["id"])
+    width, _ = image_size(Path(images_root or root) / split / first["file_name"])
+    return width / first["width"]
+
+
+def open_split(cfg: DictConfig, split: str, root: Path | None = None) -> SynLocDataset:
+    root = root or data_root(cfg, [split])
+    images_root = cfg.data.get("images_root")
+    scale = resolve_scale(root, split, cfg.data.get("scale", 1.0), images_root)
+    return SynLocDataset(root, split, scale=scale, images_root=images_root)
+
+
+def split_fingerprint(cfg: DictConfig, split: str, root: Path | None = None) -> str:
+    root = root or data_root(cfg, [split])
+    return dataset_fingerprint(root, split, images_root=cfg.data.get("images_root"))

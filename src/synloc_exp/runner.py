@@ -1,0 +1,84 @@
+"""Run one task under a tracker: the fixed shape every CLI invocation goes through."""
+
+from __future__ import annotations
+
+import importlib
+import logging
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+from synloc_exp.config import flatten
+from synloc_exp.io import atomic_write
+from synloc_exp.tracking import MlflowTracker, NullTracker, git_commit
+
+log = logging.getLogger(__name__)
+
+TaskFn = Callable[[DictConfig, Any], dict[str, float]]
+
+
+def resolve_task(dotted: str) -> TaskFn:
+    """``package.module.function`` -> the function; a clear error for a wrong name."""
+    module_name, _, attr = dotted.rpartition(".")
+    try:
+        return getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError, ValueError) as err:
+        raise ValueError(f"task.fn={dotted!r}: cannot import this function ({err})") from err
+
+
+def run_tags(cfg: DictConfig) -> dict[str, str]:
+    tags = {
+        "task": cfg.task.name,
+        "scale": cfg.get("scale_name", ""),
+        "dataset": cfg.data.name,
+        "git_commit": git_commit(cfg.paths.root),
+    }
+    tags.update({str(k): str(v) for k, v in (cfg.get("tags") or {}).items()})
+    return tags
+
+
+def open_tracker(cfg: DictConfig):
+    if not cfg.logger.enabled:
+        return NullTracker()
+    return MlflowTracker.start(
+        cfg.logger.tracking_uri,
+        cfg.logger.experiment_name,
+        run_name=cfg.logger.get("run_name") or cfg.task.name,
+        tags=run_tags(cfg),
+        parent_run_id=cfg.logger.get("parent_run_id"),
+    )
+
+
+def save_resolved_config(cfg: DictConfig, output_dir: Path) -> Path:
+    path = output_dir / "config.yaml"
+    with atomic_write(path) as handle:
+        handle.write(OmegaConf.to_yaml(cfg, resolve=True))
+    return path
+
+
+def run_task(cfg: DictConfig, tracker=None) -> dict[str, float]:
+    """Seed, open the run, call ``cfg.task.fn``, log its metrics; FAILED with the error on exception."""
+    from lightning.pytorch import seed_everything
+
+    fn = resolve_task(cfg.task.fn)
+    output_dir = Path(cfg.paths.output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    seed_everything(cfg.seed, workers=True, verbose=False)
+    tracker = tracker or open_tracker(cfg)
+    try:
+        tracker.log_params(flatten(cfg))
+        tracker.log_artifact(save_resolved_config(cfg, output_dir))
+        metrics = fn(cfg, tracker) or {}
+        tracker.log_metrics(metrics)
+    except BaseException as err:
+        log.error("task %s failed: %s (output: %s)", cfg.task.name, err, output_dir)
+        tracker.fail(err)
+        print(f"output: {output_dir}")
+        raise
+    tracker.finish()
+    print(f"output: {output_dir}")
+    if tracker.run_id:
+        print(f"mlflow run: {tracker.run_id} ({cfg.logger.tracking_uri})")
+    return metrics
