@@ -135,18 +135,22 @@ def ray_cast_to_ground(camera_matrix, undist_poly, pixels_uv, width: float, heig
     Returns ``(xy (N, 2), valid (N,))``. ``valid`` is False where the ray does not meet the plane in front
     of the camera (a pixel above the horizon, or a radius beyond the lens' field of view); ``xy`` is NaN
     there. The plane is reached through the homography of columns 0, 1, 3 of the camera matrix; its third
-    homogeneous coordinate ``w`` gives the depth of the hit point as ``1 / w``.
+    homogeneous coordinate ``w`` gives the depth of the hit point as ``1 / w``. The arithmetic runs on
+    contiguous 1-D coordinate arrays: on (N, 2) rows numpy's strided reductions are several times slower.
     """
     camera = _as_camera(camera_matrix)
-    n = normalize_pixels(pixels_uv, width, height)
-    r_img = np.linalg.norm(n, axis=1)
+    uv = _as_points(pixels_uv, 2, "pixels_uv")
+    x = (uv[:, 0] - (width - 1) / 2) / width
+    y = (uv[:, 1] - (height - 1) / 2) / width
+    r_img = np.hypot(x, y)
     angle = np.polyval(np.asarray(undist_poly, dtype=np.float64), r_img)
-    undistorted = _rescale(n, r_img, np.tan(angle))
-    homography_inv = np.linalg.inv(camera[:, [0, 1, 3]])
-    ground = np.concatenate([undistorted, np.ones((len(undistorted), 1))], axis=1) @ homography_inv.T
-    w = ground[:, 2]
+    stretch = np.tan(angle) / np.maximum(r_img, _EPS)
+    x *= stretch
+    y *= stretch
+    h = np.linalg.inv(camera[:, [0, 1, 3]])
+    w = h[2, 0] * x + h[2, 1] * y + h[2, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        xy = ground[:, :2] / w[:, None]
+        xy = np.stack([(h[0, 0] * x + h[0, 1] * y + h[0, 2]) / w, (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / w], axis=1)
     valid = (camera_handedness(camera) * w > 0) & (angle < np.pi / 2) & np.isfinite(xy).all(1)
     xy[~valid] = np.nan
     return xy, valid

@@ -1,0 +1,54 @@
+# synloc-exp: `make help` lists the targets.
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+SCALE  ?= demo
+PORT   ?= 5000
+DB     := $(CURDIR)/mlflow.db
+ONLY   ?=
+
+.DEFAULT_GOAL := help
+.PHONY: help install test test-slow lint format bench ui demo ablations clean distclean
+
+help: ## list the targets
+	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  %-12s %s\n", $$1, $$2}'
+
+$(STAMP): pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP) ## create .venv and install the package with its dev extras (-e .[dev])
+
+test: $(STAMP) ## run the default test suite (installs first if needed)
+	$(PY) -m pytest
+
+test-slow: $(STAMP) ## run the slow tests (end-to-end CLI runs, longer trainings)
+	$(PY) -m pytest -m slow
+
+lint: $(STAMP) ## ruff lint and format check
+	$(VENV)/bin/ruff check src tests benchmarks tools
+	$(VENV)/bin/ruff format --check src tests benchmarks tools
+
+format: $(STAMP) ## apply ruff's fixes and formatting
+	$(VENV)/bin/ruff check --fix src tests benchmarks tools
+	$(VENV)/bin/ruff format src tests benchmarks tools
+
+bench: $(STAMP) ## print the benchmark figures (ONLY=name runs one file)
+	$(PY) benchmarks/run.py $(ONLY)
+
+ui: $(STAMP) ## open the MLflow UI on the project's tracking database (http://127.0.0.1:$(PORT))
+	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(DB) --host 127.0.0.1 --port $(PORT)
+
+demo: $(STAMP) ## one experiment end to end (A1, demo scale)
+	$(PY) -m synloc_exp +experiment=A1 scale=$(SCALE)
+
+ablations: $(STAMP) ## the paper's ablation matrix (SCALE=demo|smoke|paper); tables in outputs/ablations/summary.md
+	$(PY) -m synloc_exp.sweep ablations scale=$(SCALE)
+
+clean: ## remove run outputs and tool caches (keeps data, stage cache and the MLflow database)
+	rm -rf outputs multirun .pytest_cache .ruff_cache .hypothesis
+	find . -name __pycache__ -type d -prune -not -path './$(VENV)/*' -exec rm -rf {} +
+
+distclean: clean ## also remove generated data, the stage cache, the MLflow database and artifacts, and .venv
+	rm -rf data cache mlflow.db mlartifacts $(VENV)

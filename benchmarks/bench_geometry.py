@@ -1,0 +1,52 @@
+"""Ray casting throughput (1e6 points) against the devkit's ``image_to_ground``."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from synloc_exp.geometry import camera_from_lens, normalize_pixels, ray_cast_to_ground
+
+N = 1_000_000
+EXAMPLE = Path(__file__).resolve().parents[2] / "shared" / "synloc-example"
+
+
+def camera():
+    if (EXAMPLE / "lens.json").is_file():
+        return camera_from_lens(np.load(EXAMPLE / "camera_matrix.npy"), json.loads((EXAMPLE / "lens.json").read_text()))
+    from synloc_exp.data.synthetic import default_camera  # pragma: no cover - without ../shared
+
+    return default_camera()
+
+
+def best_of(fn, repeats: int = 3) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def run(report) -> None:
+    matrix, _, undist = camera()
+    width, height = 3840, 2160
+    pixels = np.random.default_rng(0).uniform((0, height * 0.3), (width, height), (N, 2))
+    ours = best_of(lambda: ray_cast_to_ground(matrix, undist, pixels, width, height))
+    report("ray_cast_to_ground points/s (1e6 points, float64)", N / ours, "pts/s")
+    try:
+        import sskit
+        import torch
+    except ImportError:
+        return
+    cam_t, undist_t = torch.tensor(matrix), torch.tensor(undist)
+
+    def devkit():
+        sskit.image_to_ground(cam_t, undist_t, torch.from_numpy(normalize_pixels(pixels, width, height)))
+
+    theirs = best_of(devkit)
+    report("sskit.image_to_ground points/s (same points, float64)", N / theirs, "pts/s")
+    report("speed-up ours / devkit", theirs / ours, "x")
