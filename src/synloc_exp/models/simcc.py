@@ -1,0 +1,145 @@
+"""SimCC coordinate classification: Gaussian 1-D labels, the KL loss, decoding and flip averaging.
+
+Coordinates are in input (crop) pixels; bin ``b`` of an axis is the pixel coordinate ``b / split_ratio``.
+All functions are vectorized torch code over (N, K) keypoints.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+# mmpose's RTMPose sigmas (x, y) for its two body input sizes (w, h).
+KNOWN_SIGMAS: dict[tuple[int, int], tuple[float, float]] = {
+    (192, 256): (4.9, 5.66),
+    (288, 384): (6.0, 6.93),
+}
+
+
+def simcc_sigma(input_size: Sequence[int]) -> tuple[float, float]:
+    """Label sigma (x, y) in bins for an input (w, h): mmpose's values at 192x256 and 288x384.
+
+    Other sizes scale the 192x256 values by the size ratio (so the label covers the same share of the crop),
+    e.g. (2.45, 2.83) at 96x128.
+    """
+    size = (int(input_size[0]), int(input_size[1]))
+    if size in KNOWN_SIGMAS:
+        return KNOWN_SIGMAS[size]
+    ref_w, ref_h = 192, 256
+    sx, sy = KNOWN_SIGMAS[(ref_w, ref_h)]
+    return (round(sx * size[0] / ref_w, 3), round(sy * size[1] / ref_h, 3))
+
+
+class SimCCCodec:
+    """Encode keypoints as Gaussian SimCC labels and decode logits back to keypoints.
+
+    Args:
+        input_size: (width, height) of the network input in pixels.
+        sigma: label standard deviation (x, y) in bins; ``None`` picks :func:`simcc_sigma`.
+        simcc_split_ratio: bins per pixel (2.0 in RTMPose).
+    """
+
+    def __init__(
+        self,
+        input_size: Sequence[int],
+        sigma: Sequence[float] | None = None,
+        simcc_split_ratio: float = 2.0,
+    ) -> None:
+        self.input_size = (int(input_size[0]), int(input_size[1]))
+        self.sigma = tuple(float(s) for s in (sigma if sigma is not None else simcc_sigma(self.input_size)))
+        if len(self.sigma) != 2 or min(self.sigma) <= 0:
+            raise ValueError(f"SimCCCodec: sigma must be two positive numbers (x, y), got {sigma}")
+        self.split = float(simcc_split_ratio)
+        self.bins = (int(self.input_size[0] * self.split), int(self.input_size[1] * self.split))
+
+    def encode(self, keypoints: torch.Tensor, visible: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """keypoints (N, K, 2) input pixels, visible (N, K) -> target_x (N, K, Wb), target_y (N, K, Hb),
+        weight (N, K).
+
+        ``target(b) = exp(-(b - mu)^2 / (2 sigma^2))`` with ``mu = round(kpt * split)`` (peak 1). The weight is
+        0 for invisible keypoints and where the +-3 sigma window lies entirely outside the bins.
+        """
+        if keypoints.shape[-1] != 2 or keypoints.shape[:-1] != visible.shape:
+            raise ValueError(
+                f"SimCCCodec.encode: keypoints (N, K, 2) and visible (N, K) expected, got "
+                f"{tuple(keypoints.shape)} and {tuple(visible.shape)}"
+            )
+        mu = torch.floor(keypoints.float() * self.split + 0.5)  # (N, K, 2) integer bins, as mmpose rounds
+        sigma = keypoints.new_tensor(self.sigma, dtype=torch.float32)
+        bins = keypoints.new_tensor(self.bins, dtype=torch.float32)
+        radius = 3 * sigma
+        inside = ((mu - radius) < bins).all(-1) & ((mu + radius + 1) >= 0).all(-1)
+        weight = (visible > 0) & inside
+        targets = []
+        for axis in range(2):
+            b = torch.arange(self.bins[axis], dtype=torch.float32, device=keypoints.device)
+            d = b - mu[..., axis : axis + 1]
+            targets.append(torch.exp(-(d**2) / (2 * self.sigma[axis] ** 2)))
+        w = weight.to(torch.float32)
+        return targets[0] * w[..., None], targets[1] * w[..., None], w
+
+    def decode(self, logits_x: torch.Tensor, logits_y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """logits (N, K, Wb), (N, K, Hb) -> keypoints (N, K, 2) input pixels, scores (N, K).
+
+        Argmax per axis on the raw logits; the score is ``min(max_x, max_y)``; a keypoint with score <= 0 is
+        marked invalid by the score alone (its location is still the argmax).
+        """
+        max_x, idx_x = logits_x.max(dim=-1)
+        max_y, idx_y = logits_y.max(dim=-1)
+        keypoints = torch.stack([idx_x, idx_y], dim=-1).to(torch.float32) / self.split
+        return keypoints, torch.minimum(max_x, max_y)
+
+
+def flip_average(
+    logits: tuple[torch.Tensor, torch.Tensor],
+    flipped_logits: tuple[torch.Tensor, torch.Tensor],
+    flip_indices: Sequence[int],
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Average the logits of a crop and of its horizontal mirror (each (N, K, bins)).
+
+    The mirror's x logits are reversed along the bins and both axes' channels swapped by ``flip_indices``
+    (for pelvis / pelvis_ground, ``[0, 1]``: both map to themselves), as mmpose's flip test does.
+    """
+    index = torch.as_tensor(list(flip_indices), device=logits[0].device)
+    fx = flipped_logits[0].index_select(1, index).flip(-1)
+    fy = flipped_logits[1].index_select(1, index)
+    return (logits[0] + fx) * 0.5, (logits[1] + fy) * 0.5
+
+
+class KLDiscretLoss(nn.Module):
+    """mmpose's KLDiscretLoss with ``label_softmax``: KL(softmax(beta * gt) || softmax(beta * pred)).
+
+    Per keypoint and axis the KL divergence is averaged over bins, multiplied by the keypoint weight, then
+    summed over samples and keypoints; x plus y, divided by K (so the value is per keypoint, summed over the
+    batch, exactly as mmpose).
+    """
+
+    def __init__(self, beta: float = 10.0, label_softmax: bool = True, use_target_weight: bool = True) -> None:
+        super().__init__()
+        self.beta = float(beta)
+        self.label_softmax = label_softmax
+        self.use_target_weight = use_target_weight
+
+    def _axis(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        log_pt = F.log_softmax(pred * self.beta, dim=-1)
+        if self.label_softmax:
+            target = F.softmax(target * self.beta, dim=-1)
+        # xlogy keeps 0 * log 0 = 0 for labels without softmax.
+        kl = torch.xlogy(target, target) - target * log_pt
+        return kl.mean(dim=-1)  # (N, K)
+
+    def forward(
+        self,
+        pred: tuple[torch.Tensor, torch.Tensor],
+        target: tuple[torch.Tensor, torch.Tensor],
+        weight: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """pred, target: ((N, K, Wb), (N, K, Hb)); weight (N, K) -> scalar."""
+        num_keypoints = pred[0].shape[1]
+        loss = self._axis(pred[0], target[0]) + self._axis(pred[1], target[1])
+        if self.use_target_weight and weight is not None:
+            loss = loss * weight
+        return loss.sum() / num_keypoints
