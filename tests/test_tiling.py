@@ -256,6 +256,8 @@ def test_expand_windows_on_given_windows():
     )
     np.testing.assert_array_equal(windows, [[100, 100, 220, 200]])
     assert iterations == 1
+    with pytest.raises(ValueError, match="whole pixels"):
+        expand_windows([[0.5, 0, 10, 10]], np.zeros((0, 4)), width=20, height=20)
 
 
 # --- merging -------------------------------------------------------------------------------------------

@@ -151,29 +151,43 @@ def expand_windows(
         raise ValueError(f"expand_windows: delta must be >= 0 (a negative margin can loop forever), got {delta}")
     if max_iter < 0:
         raise ValueError(f"expand_windows: max_iter must be >= 0, got {max_iter}")
-    win = np.array(windows, dtype=np.int64).reshape(-1, 4)
+    # Windows stay float64 inside the loop (integer-valued, so exact); fewer conversions per round.
+    win = np.array(windows, dtype=np.float64).reshape(-1, 4)
+    if not np.array_equal(win, np.round(win)):
+        raise ValueError("expand_windows: windows must be whole pixels (integer [x1, y1, x2, y2])")
     boxes = _as_boxes(coarse_boxes, "expand_windows: coarse_boxes")
-    boxes = np.clip(boxes, 0.0, np.array([width, height, width, height], dtype=np.float64))
-    lo = np.zeros(2, dtype=np.int64)
-    hi = np.array([width, height], dtype=np.int64)
+    size = np.array([width, height], dtype=np.float64)
+    boxes = np.clip(boxes, 0.0, np.concatenate([size, size]))
+    bx1, by1, bx2, by2 = (np.ascontiguousarray(c) for c in boxes.T)
+    # The edges each box asks for, grown by delta, rounded outwards and clamped once for all rounds:
+    # max(0, min(w, v)) == min(w, max(0, v)) for w >= 0, and floor / ceil commute with min / max.
+    ask_lo = np.maximum(np.floor(boxes[:, :2] - delta), 0.0).T.copy()
+    ask_hi = np.minimum(np.ceil(boxes[:, 2:] + delta), size).T.copy()
     iterations = 0
     while True:
-        partial = partial_containment(win, boxes)
+        wx1, wy1, wx2, wy2 = (win[:, i : i + 1] for i in range(4))
+        intersects = (bx1 < wx2) & (bx2 > wx1) & (by1 < wy2) & (by2 > wy1)
+        partial = intersects & ((bx1 < wx1) | (by1 < wy1) | (bx2 > wx2) | (by2 > wy2))
         if not partial.any():
-            return win, iterations
+            return win.astype(np.int64), iterations
         if iterations == max_iter:
             log.warning(
                 "BAAT did not converge within max_iter=%d: %d partially contained box-window pairs remain",
                 max_iter,
                 int(partial.sum()),
             )
-            return win, iterations
-        # Windows without partial boxes see +inf / -inf here and keep their edges through min / max.
-        need_lo = np.where(partial[..., None], boxes[None, :, :2], np.inf).min(axis=1)
-        need_hi = np.where(partial[..., None], boxes[None, :, 2:], -np.inf).max(axis=1)
-        new_lo = np.minimum(win[:, :2], np.floor(need_lo - delta))
-        new_hi = np.maximum(win[:, 2:], np.ceil(need_hi + delta))
-        win = np.concatenate([np.maximum(new_lo, lo), np.minimum(new_hi, hi)], axis=1).astype(np.int64)
+            return win.astype(np.int64), iterations
+        # Union with the current window (the printed equation omits it and can shrink a window); windows
+        # without partial boxes see +inf / -inf and keep their edges.
+        win = np.stack(
+            [
+                np.minimum(win[:, 0], np.where(partial, ask_lo[0], np.inf).min(axis=1)),
+                np.minimum(win[:, 1], np.where(partial, ask_lo[1], np.inf).min(axis=1)),
+                np.maximum(win[:, 2], np.where(partial, ask_hi[0], -np.inf).max(axis=1)),
+                np.maximum(win[:, 3], np.where(partial, ask_hi[1], -np.inf).max(axis=1)),
+            ],
+            axis=1,
+        )
         iterations += 1
 
 
