@@ -6,10 +6,17 @@ defaults:
   - trainer: default
   - logger: mlflow
   - hydra: default
+  - tiling: full
+  - pipeline: default
   - task: inspect_data
-  - scale: demo
+  # After _self_, so that a scale preset overrides the values below; experiments come last of all.
   - _self_
+  - scale: demo
 
 seed: 0
+# The SAHI grid shared by SAHI-crop detector training and the sahi/baat tilings (set per scale).
+grid:
+  slice_size: 320
+  overlap: 0.2
 split: val
 tags: {}

@@ -1,0 +1,3 @@
+# The ground-truth boxes with score 1: the upper bound of any detector.
+defaults: [full]
+strategy: gt

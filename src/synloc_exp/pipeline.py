@@ -1,0 +1,317 @@
+"""The localizer: frame -> boxes (full | sahi | baat | gt) -> two keypoints per box -> ray casting -> results.
+
+Detector calls are batched over every window of a batch of frames, the pose model over every box of a
+batch of frames, and decoding runs ahead of the models in data-loader workers. Results are in the SynLoc
+results format: ``image_id``, ``category_id``, ``score``, ``bbox`` [x, y, w, h], ``keypoints`` flat
+(pelvis, pelvis_ground) with confidences, ``position_on_pitch`` [x, y] in metres.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+from tqdm import tqdm
+
+from synloc_exp.geometry import ray_cast_to_ground
+from synloc_exp.tiling import baat_windows, merge_detections, sahi_grid, shift_boxes
+
+log = logging.getLogger(__name__)
+
+STRATEGIES = ("full", "sahi", "baat", "gt")
+POSITIONS = ("keypoint", "bbox_bottom")
+SCORE_MODES = ("detection", "detection_x_keypoint")
+GROUND = 1  # keypoint index of pelvis_ground
+
+
+@dataclass(frozen=True)
+class TilingSettings:
+    """How boxes are found in a frame (the paper's section 3.1 and its ablation)."""
+
+    strategy: str = "baat"
+    slice_size: int = 320
+    overlap: float = 0.2
+    # sahi: also run the whole frame (SAHI's perform_standard_pred); baat: merge the coarse pass too.
+    full_frame_pass: bool = True
+    coarse_score: float = 0.001
+    # Coarse boxes at or above this score steer BAAT's expansion; None: every coarse box (the paper).
+    steer_threshold: float | None = None
+    delta: float = 5.0
+    max_iter: int = 100
+    merge_method: str = "greedynmm"
+    merge_metric: str = "ios"
+    merge_threshold: float = 0.5
+    score_threshold: float = 0.05
+    max_detections: int = 100
+
+    def __post_init__(self):
+        if self.strategy not in STRATEGIES:
+            raise ValueError(f"tiling.strategy must be one of {STRATEGIES}, got {self.strategy!r}")
+
+
+@dataclass
+class LocalizerStats:
+    frames: int = 0
+    windows: int = 0
+    window_area: float = 0.0
+    baat_iterations: int = 0
+    baat_seconds: float = 0.0
+    detections: int = 0
+    dropped_rays: int = 0
+    seconds: dict[str, float] = field(default_factory=lambda: defaultdict(float))
+
+    def summary(self) -> dict[str, float]:
+        frames = max(self.frames, 1)
+        out = {
+            "frames": float(self.frames),
+            "windows_per_frame": self.windows / frames,
+            "window_mean_area_px": self.window_area / max(self.windows, 1),
+            "detections_per_frame": self.detections / frames,
+            "dropped_rays": float(self.dropped_rays),
+        }
+        if self.baat_iterations:
+            out["baat_iterations_per_frame"] = self.baat_iterations / frames
+            out["baat_ms_per_frame"] = 1000 * self.baat_seconds / frames
+        total = sum(self.seconds.values())
+        out.update({f"seconds_{k}": v for k, v in self.seconds.items()})
+        out["frames_per_second"] = self.frames / total if total else 0.0
+        return out
+
+
+class _Frames(Dataset):
+    """Decodes frames in data-loader workers so that JPEG decoding overlaps with the models."""
+
+    def __init__(self, dataset, indices: Sequence[int] | None = None):
+        self.dataset = dataset
+        self.indices = list(range(len(dataset))) if indices is None else list(indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> dict:
+        return self.dataset[self.indices[i]]
+
+
+def _collate(frames: list[dict]) -> list[dict]:
+    return frames
+
+
+def xywh_to_xyxy(boxes) -> np.ndarray:
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    return np.concatenate([boxes[:, :2], boxes[:, :2] + boxes[:, 2:]], axis=1)
+
+
+def gt_boxes(frame: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The ground-truth boxes of a frame with score 1: the upper-bound strategy."""
+    boxes = xywh_to_xyxy([ann["bbox"] for ann in frame["annotations"]])
+    return boxes, np.ones(len(boxes))
+
+
+def bbox_bottom_centre(boxes: np.ndarray) -> np.ndarray:
+    """(N, 4) xyxy -> (N, 2) bottom centres ``(x1 + x2) / 2, y2`` (the devkit's bbox surrogate)."""
+    return np.stack([(boxes[:, 0] + boxes[:, 2]) / 2, boxes[:, 3]], axis=1)
+
+
+class Localizer:
+    """Runs one tiling strategy with a detector, the pose model on every box, and ray casting.
+
+    ``detector`` is a ``YOLODetector`` (None for ``gt``); ``pose`` the pose network (None for the
+    ``bbox_bottom`` position, which needs no keypoints).
+    """
+
+    def __init__(
+        self,
+        tiling: TilingSettings,
+        detector=None,
+        pose=None,
+        detector_input_size: int = 320,
+        detector_batch_size: int = 16,
+        pose_batch_size: int = 64,
+        position: str = "keypoint",
+        score_mode: str = "detection",
+        frames_per_batch: int = 4,
+        num_workers: int = 1,
+        device: str | torch.device = "cpu",
+        progress: bool = True,
+    ):
+        if position not in POSITIONS:
+            raise ValueError(f"pipeline.position must be one of {POSITIONS}, got {position!r}")
+        if score_mode not in SCORE_MODES:
+            raise ValueError(f"pipeline.score_mode must be one of {SCORE_MODES}, got {score_mode!r}")
+        if tiling.strategy != "gt" and detector is None:
+            raise ValueError(f"tiling.strategy={tiling.strategy!r} needs a detector")
+        if position == "keypoint" and pose is None:
+            raise ValueError("pipeline.position='keypoint' needs a pose model")
+        self.tiling = tiling
+        self.detector = detector.eval().to(device) if detector is not None else None
+        self.pose = pose.eval().to(device) if pose is not None else None
+        self.detector_input_size = detector_input_size
+        self.detector_batch_size = detector_batch_size
+        self.pose_batch_size = pose_batch_size
+        self.position = position
+        self.score_mode = score_mode
+        self.frames_per_batch = frames_per_batch
+        self.num_workers = num_workers
+        self.device = torch.device(device)
+        self.progress = progress
+        self.stats = LocalizerStats()
+
+    # -- detection ---------------------------------------------------------------------------------
+    def _detect(self, images: list[np.ndarray], score_threshold: float) -> list[tuple[np.ndarray, np.ndarray]]:
+        from synloc_exp.detector.inference import detect
+
+        return detect(
+            self.detector,
+            images,
+            self.detector_input_size,
+            score_threshold=score_threshold,
+            batch_size=self.detector_batch_size,
+            device=self.device,
+        )
+
+    def _windows(self, frame: dict, coarse: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
+        t = self.tiling
+        width, height = frame["width"], frame["height"]
+        if t.strategy == "sahi":
+            return sahi_grid(width, height, t.slice_size, t.overlap)
+        start = time.perf_counter()
+        windows, iterations = baat_windows(
+            width,
+            height,
+            coarse[0],
+            t.slice_size,
+            t.overlap,
+            delta=t.delta,
+            max_iter=t.max_iter,
+            scores=coarse[1],
+            steer_threshold=t.steer_threshold,
+        )
+        self.stats.baat_seconds += time.perf_counter() - start
+        self.stats.baat_iterations += iterations
+        # Grown windows can coincide; detecting on a duplicate adds nothing but time.
+        _, first = np.unique(windows, axis=0, return_index=True)
+        return windows[np.sort(first)]
+
+    def detect_frames(self, frames: list[dict]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per frame ``(boxes (N, 4) xyxy frame pixels, scores (N,))``, merged across windows, best first."""
+        t = self.tiling
+        if t.strategy == "gt":
+            return [gt_boxes(frame) for frame in frames]
+        images = [frame["image"] for frame in frames]
+        if t.strategy == "full":
+            found = self._detect(images, t.score_threshold)
+            self.stats.windows += len(frames)
+            self.stats.window_area += sum(im.shape[0] * im.shape[1] for im in images)
+            return [self._cap(b.astype(np.float64), s.astype(np.float64)) for b, s in found]
+        coarse = self._detect(images, t.coarse_score) if t.strategy == "baat" else [None] * len(frames)
+        windows = [self._windows(frame, c) for frame, c in zip(frames, coarse, strict=True)]
+        crops = [im[y1:y2, x1:x2] for im, ws in zip(images, windows, strict=True) for x1, y1, x2, y2 in ws]
+        found = self._detect(crops, t.score_threshold)
+        if t.full_frame_pass and t.strategy == "sahi":
+            full = self._detect(images, t.score_threshold)
+        elif t.full_frame_pass:
+            full = [(b[s >= t.score_threshold], s[s >= t.score_threshold]) for b, s in coarse]
+        else:
+            full = [(np.zeros((0, 4)), np.zeros(0))] * len(frames)
+        out, k = [], 0
+        for ws, (full_boxes, full_scores) in zip(windows, full, strict=True):
+            boxes, scores = [np.asarray(full_boxes, dtype=np.float64)], [np.asarray(full_scores, dtype=np.float64)]
+            for window in ws:
+                crop_boxes, crop_scores = found[k]
+                k += 1
+                boxes.append(shift_boxes(crop_boxes.astype(np.float64), window[:2]))
+                scores.append(crop_scores.astype(np.float64))
+            self.stats.windows += len(ws)
+            self.stats.window_area += float(((ws[:, 2] - ws[:, 0]) * (ws[:, 3] - ws[:, 1])).sum())
+            merged, merged_scores, _ = merge_detections(
+                np.concatenate(boxes),
+                np.concatenate(scores),
+                method=t.merge_method,
+                metric=t.merge_metric,
+                threshold=t.merge_threshold,
+            )
+            out.append(self._cap(merged, merged_scores))
+        return out
+
+    def _cap(self, boxes: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        order = np.argsort(-scores, kind="stable")[: self.tiling.max_detections]
+        return boxes[order].reshape(-1, 4), scores[order]
+
+    # -- keypoints and positions -------------------------------------------------------------------
+    def keypoints(self, frames: list[dict], boxes: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per frame ``(keypoints (N, 2, 2) frame pixels, confidences (N, 2))``."""
+        if self.position == "bbox_bottom":
+            out = []
+            for b in boxes:
+                bottom = bbox_bottom_centre(b)
+                centre = np.stack([(b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2], axis=1)
+                out.append((np.stack([centre, bottom], axis=1), np.ones((len(b), 2))))
+            return out
+        from synloc_exp.pose.inference import estimate
+
+        return estimate(
+            self.pose, [f["image"] for f in frames], boxes, batch_size=self.pose_batch_size, device=self.device
+        )
+
+    def frame_results(
+        self, frame: dict, boxes: np.ndarray, scores: np.ndarray, keypoints: np.ndarray, confidences: np.ndarray
+    ) -> list[dict]:
+        xy, valid = ray_cast_to_ground(
+            frame["camera_matrix"], frame["undist_poly"], keypoints[:, GROUND], frame["width"], frame["height"]
+        )
+        self.stats.dropped_rays += int((~valid).sum())
+        if self.score_mode == "detection_x_keypoint":
+            scores = scores * confidences[:, GROUND]
+        results = []
+        for i in np.flatnonzero(valid):
+            x1, y1, x2, y2 = boxes[i].tolist()
+            flat = np.concatenate([keypoints[i], confidences[i][:, None]], axis=1).reshape(-1)
+            results.append(
+                {
+                    "image_id": int(frame["image_id"]),
+                    "category_id": 1,
+                    "score": float(scores[i]),
+                    "bbox": [x1, y1, x2 - x1, y2 - y1],
+                    "keypoints": [float(v) for v in flat],
+                    "position_on_pitch": [float(xy[i, 0]), float(xy[i, 1])],
+                }
+            )
+        return results
+
+    def run(self, dataset, indices: Sequence[int] | None = None) -> list[dict]:
+        """Localize every (or the given) frame of ``dataset``; returns the results list."""
+        loader = DataLoader(
+            _Frames(dataset, indices),
+            batch_size=self.frames_per_batch,
+            num_workers=self.num_workers,
+            collate_fn=_collate,
+            persistent_workers=False,
+        )
+        results: list[dict] = []
+        clock = time.perf_counter()
+        with torch.inference_mode():
+            for frames in tqdm(loader, desc=f"localize ({self.tiling.strategy})", disable=not self.progress):
+                now = time.perf_counter()
+                self.stats.seconds["decode"] += now - clock
+                detections = self.detect_frames(frames)
+                clock, now = now, time.perf_counter()
+                self.stats.seconds["detect"] += now - clock
+                keypoints = self.keypoints(frames, [b for b, _ in detections])
+                clock, now = now, time.perf_counter()
+                self.stats.seconds["pose"] += now - clock
+                for frame, (boxes, scores), (kps, conf) in zip(frames, detections, keypoints, strict=True):
+                    results.extend(self.frame_results(frame, boxes, scores, np.asarray(kps), np.asarray(conf)))
+                    self.stats.detections += len(boxes)
+                self.stats.frames += len(frames)
+                clock = time.perf_counter()
+                self.stats.seconds["raycast"] += clock - now
+        return results
+
+    def settings(self) -> dict:
+        return {**asdict(self.tiling), "position": self.position, "score_mode": self.score_mode}
