@@ -1,0 +1,189 @@
+"""COCO evaluation on pycocotools: box AP, and mAP-LocSim as the devkit's ``LocSimCOCOeval`` port.
+
+The devkit runs on xtcocotools, which does not work with numpy 2. Porting it to pycocotools falls into
+two traps that give wrong numbers without any error:
+
+1. the release numbers annotations from 0, and pycocotools' ``accumulate`` tests ``dtMatches`` for
+   truthiness, so a match to ground-truth id 0 counts as a false positive: ids are renumbered from 1;
+2. pycocotools marks unmatched detections with 0 in ``dtMatches`` where xtcocotools uses -1, and the
+   devkit's frame accuracy counts ``dtMatches > -1``: here it counts ``dtMatches > 0``.
+
+The LocSim port is the loop-based reference the vectorized :func:`~synloc_exp.evaluation.evaluate_locsim`
+is tested against (``backend="pycocotools"``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from pycocotools.coco import COCO
+from pycocotools.cocoeval import COCOeval
+
+from synloc_exp.evaluation.locsim import (
+    AREA_ALL,
+    POSITION_PITCH,
+    Accumulated,
+    check_image_ids,
+    detection_positions,
+    images_by_id,
+    load_gt,
+    load_results,
+    locsim,
+    numeric_column,
+    result_areas,
+    result_where,
+    summarize,
+)
+
+BOX_KEYS = ("AP", "AP50", "AP75", "APs", "APm", "APl", "AR1", "AR10", "AR100", "ARs", "ARm", "ARl")
+
+
+def _quiet():
+    return contextlib.redirect_stdout(io.StringIO())
+
+
+def _coco(dataset: dict) -> COCO:
+    coco = COCO()
+    coco.dataset = dataset
+    with _quiet():
+        coco.createIndex()
+    return coco
+
+
+def _gt_coco(gt: Mapping) -> COCO:
+    """pycocotools ground truth with annotation ids renumbered from 1 (trap 1) and ``iscrowd`` present."""
+    anns = [dict(a, id=k + 1, iscrowd=a.get("iscrowd", 0)) for k, a in enumerate(gt["annotations"])]
+    categories = gt.get("categories") or [{"id": 1, "name": "person"}]
+    return _coco({"images": list(gt["images"]), "annotations": anns, "categories": list(categories)})
+
+
+def _dt_coco(gt_coco: COCO, results: Sequence[Mapping], extra: Sequence[dict] | None = None) -> COCO:
+    """Results as ``loadRes`` makes them (ids from 1, area as COCO sets it), without mutating the input."""
+    areas = result_areas(results, results[0] if results else None)
+    anns = [
+        dict(r, id=j + 1, area=float(areas[j]), iscrowd=0, **(extra[j] if extra else {})) for j, r in enumerate(results)
+    ]
+    return _coco(
+        {
+            "images": list(gt_coco.dataset["images"]),
+            "annotations": anns,
+            "categories": list(gt_coco.dataset["categories"]),
+        }
+    )
+
+
+class PycocoLocSimEval(COCOeval):
+    """The devkit's ``LocSimCOCOeval`` on pycocotools: the IoU matrix replaced by LocSim of ground distances.
+
+    Detections carry their ground position in ``_xy`` (computed beforehand, as the devkit computes it).
+    Ground-truth ids must not be 0 (see the module docstring).
+    """
+
+    def __init__(self, coco_gt: COCO, coco_dt: COCO, tau: float):
+        super().__init__(coco_gt, coco_dt, "bbox")
+        self.locsim_tau = tau
+
+    def computeIoU(self, imgId, catId):  # noqa: N802 - pycocotools' name
+        p = self.params
+        gt, dt = self._gts[imgId, catId], self._dts[imgId, catId]
+        if len(gt) == 0 or len(dt) == 0:
+            return []
+        inds = np.argsort([-d["score"] for d in dt], kind="mergesort")
+        dt = [dt[i] for i in inds][: p.maxDets[-1]]
+        bev_dt = np.array([d["_xy"] for d in dt])
+        bev_gt = np.array([g["position_on_pitch"] for g in gt])
+        aa, bb = np.meshgrid(bev_gt[:, 0], bev_dt[:, 0])
+        dist2 = (aa - bb) ** 2
+        aa, bb = np.meshgrid(bev_gt[:, 1], bev_dt[:, 1])
+        dist2 += (aa - bb) ** 2
+        return locsim(dist2, self.locsim_tau)
+
+    def frame_accuracy(self, threshold: float) -> float:
+        rng = list(AREA_ALL)
+        at50 = self.params.iouThrs == 0.5
+        ok = bad = 0
+        for e in self.evalImgs:
+            if e is None or list(e["aRng"]) != rng:
+                continue
+            matches = (e["dtMatches"][at50] > 0)[0]  # trap 2: pycocotools' "unmatched" is 0
+            if (np.array(e["dtScores"])[matches] > threshold).sum() == len(e["gtIds"]):
+                ok += 1
+            else:
+                bad += 1
+        return ok / (ok + bad) if ok + bad else float("nan")
+
+
+def evaluate_locsim_pycocotools(
+    gt: Mapping,
+    results: Sequence[Mapping],
+    *,
+    tau: float = 1.0,
+    score_threshold: float | None = None,
+    position: str = POSITION_PITCH,
+    keypoint_index: int | None = None,
+    gt_source: str = "<ground truth>",
+    results_source: str = "<results>",
+) -> dict[str, float]:
+    """mAP-LocSim with pycocotools' loops; same keys and numbers as the vectorized evaluator."""
+    images = images_by_id(gt)
+    check_image_ids(results, images, results_source, gt_source)
+    for k, r in enumerate(results):
+        if "category_id" not in r:
+            raise ValueError(f"{results_source}: {result_where(k, r)}: field 'category_id': missing")
+    xy = detection_positions(
+        results,
+        None if position == POSITION_PITCH else [images[r["image_id"]] for r in results],
+        position=position,
+        keypoint_index=keypoint_index,
+        source=results_source,
+    )
+    numeric_column(results, "score", None, results_source, "a finite number", result_where)
+    coco_gt = _gt_coco(gt)
+    coco_dt = _dt_coco(coco_gt, results, [{"_xy": xy[j]} for j in range(len(results))])
+    ev = PycocoLocSimEval(coco_gt, coco_dt, tau)
+    with _quiet():
+        ev.evaluate()
+        ev.accumulate()
+    p = ev.params
+    area = p.areaRngLbl.index("all")
+    dets = int(np.argmax(p.maxDets))
+    acc = Accumulated(
+        precision=ev.eval["precision"][:, :, 0, area, dets],
+        recall=ev.eval["recall"][:, 0, area, dets],
+        scores=ev.eval["scores"][:, :, 0, area, dets],
+    )
+    stats = summarize(acc, ev.frame_accuracy, score_threshold, iou_thrs=p.iouThrs, rec_thrs=p.recThrs)
+    evaluated = [e for e in ev.evalImgs if e is not None and list(e["aRng"]) == list(AREA_ALL)]
+    stats["num_gt"] = float(sum(len(e["gtIds"]) for e in evaluated))
+    stats["num_detections"] = float(sum(len(e["dtIds"]) for e in evaluated))
+    return stats
+
+
+def evaluate_boxes(gt, results) -> dict[str, float]:
+    """The twelve COCO box statistics (pycocotools), keys :data:`BOX_KEYS`, as fractions.
+
+    ``gt``: path or loaded dict (ground-truth ``area`` is the release's segmentation area); ``results``:
+    path or list of ``{image_id, category_id, bbox, score}``.
+    """
+    gt_data, gt_source = load_gt(gt)
+    items, source = load_results(results)
+    check_image_ids(items, images_by_id(gt_data), source, gt_source)
+    numeric_column(items, "bbox", 4, source, "[x, y, w, h] in pixels", result_where)
+    numeric_column(items, "score", None, source, "a finite number", result_where)
+    for k, r in enumerate(items):
+        if "category_id" not in r:
+            raise ValueError(f"{source}: {result_where(k, r)}: field 'category_id': missing")
+    for k, a in enumerate(gt_data["annotations"]):
+        if "bbox" not in a or "area" not in a:
+            raise ValueError(f"{gt_source}: annotations[{k}] (id {a.get('id', '?')}): box AP needs 'bbox' and 'area'")
+    coco_gt = _gt_coco(gt_data)
+    coco_dt = _dt_coco(coco_gt, items)
+    ev = COCOeval(coco_gt, coco_dt, "bbox")
+    with _quiet():
+        ev.evaluate()
+        ev.accumulate()
+        ev.summarize()
+    return {key: float(value) for key, value in zip(BOX_KEYS, ev.stats, strict=True)}

@@ -1,0 +1,712 @@
+"""mAP-LocSim, the SynLoc benchmark metric, vectorized and equal to the devkit's ``LocSimCOCOeval``.
+
+The devkit (``sskit.coco.LocSimCOCOeval``, on xtcocotools) is COCO box evaluation with the IoU matrix
+replaced by LocSim(d) = exp(ln(0.05) d^2 / tau^2), d the ground-plane distance in metres. This module
+reproduces it number for number without its per-image Python loops:
+
+- detections are sorted per image by score (stable, so ties keep the input order) and capped at 100;
+- greedy matching runs for all images and all ten LocSim thresholds at once, one detection rank at a time;
+  each detection takes, among the still unmatched ground truths with LocSim >= threshold, the one with the
+  highest LocSim, the *last* one on ties (COCO's loop replaces its best match on ``>=``);
+- precision/recall/score arrays over the 101 recall points follow COCO's ``accumulate``, and the threshold,
+  precision, recall, F1 and frame accuracy follow the devkit's ``summarize_locsim``.
+
+Only the statistics the benchmark reports are computed: the "all" area range at 100 detections per image.
+The pycocotools-based evaluator in :mod:`synloc_exp.evaluation.cocoeval` gives the full COCO table and
+serves as the second, loop-based implementation the tests compare against.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+# COCO's evaluation parameters, built exactly as xtcocotools/pycocotools build them (np.linspace, not
+# np.arange, so that 0.75 is found by equality).
+LOCSIM_THRESHOLDS = np.linspace(0.5, 0.95, int(np.round((0.95 - 0.5) / 0.05)) + 1, endpoint=True)
+RECALL_THRESHOLDS = np.linspace(0.0, 1.00, int(np.round((1.00 - 0.0) / 0.01)) + 1, endpoint=True)
+MAX_DETECTIONS = 100
+# COCO's "all" area range: a ground truth (or unmatched detection) outside it is ignored.
+AREA_ALL = (0.0, 1e5**2)
+
+POSITION_PITCH = "position_on_pitch"
+POSITION_KEYPOINT = "keypoint"
+POSITION_BBOX = "bbox"
+
+# Keys of the dict returned by evaluate_locsim, all floats (fractions like the devkit's stats).
+LOCSIM_KEYS = (
+    "map_locsim",
+    "ap50_locsim",
+    "ap75_locsim",
+    "ar_locsim",
+    "precision",
+    "recall",
+    "f1",
+    "score_threshold",
+    "frame_accuracy",
+    "num_gt",
+    "num_detections",
+)
+
+
+def locsim(dist2: np.ndarray, tau: float = 1.0) -> np.ndarray:
+    """LocSim of squared ground distances (any shape): 1 at distance 0, 0.05 at distance ``tau`` metres."""
+    # Same expression and operation order as the devkit, so the values are bit for bit equal.
+    return np.exp(np.log(0.05) * dist2 / tau**2)
+
+
+class EvaluationInputError(ValueError):
+    """Ground truth or results that cannot be evaluated; the message names the source, entry and field."""
+
+
+def load_results(results, source: str | None = None) -> tuple[list[dict], str]:
+    """A results file (json list) or an in-memory list -> ``(list of result dicts, source name)``."""
+    if isinstance(results, str | os.PathLike):
+        from synloc_exp.io import read_json
+
+        path = os.fspath(results)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"results file not found: {path}")
+        data = read_json(path)
+        source = source or path
+    else:
+        data = results
+        source = source or "<results>"
+    if not isinstance(data, list | tuple):
+        raise EvaluationInputError(f"{source}: expected a json list of detections, got {type(data).__name__}")
+    for index, item in enumerate(data):
+        if not isinstance(item, Mapping):
+            raise EvaluationInputError(f"{source}: results[{index}]: expected a dict, got {type(item).__name__}")
+    return list(data), source
+
+
+def load_gt(gt) -> tuple[Mapping, str]:
+    """An annotation file (validated by ``synloc_exp.data.load_annotations``) or a loaded dict."""
+    if isinstance(gt, str | os.PathLike):
+        from synloc_exp.data import load_annotations
+
+        return load_annotations(gt), os.fspath(gt)
+    if not isinstance(gt, Mapping):
+        raise EvaluationInputError(f"ground truth: expected a path or a COCO dict, got {type(gt).__name__}")
+    for field in ("images", "annotations"):
+        if not isinstance(gt.get(field), list):
+            raise EvaluationInputError(f"<ground truth>: top level: field {field!r}: expected a list")
+    return gt, "<ground truth>"
+
+
+def result_where(index: int, item: Mapping) -> str:
+    return f"results[{index}] (image_id {item.get('image_id', '?')})"
+
+
+def annotation_where(index: int, item: Mapping) -> str:
+    return f"annotations[{index}] (id {item.get('id', '?')})"
+
+
+def field_error(source: str, where: str, item: Mapping, field: str, expected: str) -> EvaluationInputError:
+    shown = repr(item.get(field, "<missing>"))
+    shown = shown if len(shown) <= 80 else shown[:77] + "..."
+    return EvaluationInputError(f"{source}: {where}: field {field!r}: expected {expected}, got {shown}")
+
+
+def numeric_column(
+    items: Sequence[Mapping],
+    field: str,
+    width: int | None,
+    source: str,
+    expected: str,
+    where: Callable[[int, Mapping], str],
+) -> np.ndarray:
+    """Stack ``item[field]`` of every item into a float64 array (D,) or (D, width) of finite numbers.
+
+    On bad input the first offending entry is named, ``where(position_in_items, item)`` saying where it is.
+    """
+    if not items:
+        return np.zeros((0,) if width is None else (0, width))
+    try:
+        values = np.asarray([item[field] for item in items], dtype=np.float64)
+        if width is not None:
+            values = values.reshape(len(items), -1)
+        if (values.shape[1] == width if width is not None else values.ndim == 1) and np.isfinite(values).all():
+            return values
+    except (KeyError, TypeError, ValueError):
+        pass
+    for index, item in enumerate(items):
+        try:
+            value = np.asarray(item[field], dtype=np.float64)
+            ok = bool(np.isfinite(value).all()) and (value.size == width if width else value.ndim == 0)
+        except (KeyError, TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise field_error(source, where(index, item), item, field, expected)
+    raise field_error(source, where(0, items[0]), items[0], field, expected)
+
+
+def normalized_pixels_float32(pixels_uv: np.ndarray, width: np.ndarray, height: np.ndarray) -> np.ndarray:
+    """(N, 2) pixels of images (N,) wide and high -> (N, 2) width-normalized coordinates cast to float32.
+
+    The devkit computes ``((uv - ((w - 1) / 2, (h - 1) / 2)) / w).astype(np.float32)`` with float32 ``w``
+    and ``h`` before ray casting; keeping the cast reproduces its positions to float32 precision.
+    """
+    w = np.asarray(width, dtype=np.float32)[:, None]
+    h = np.asarray(height, dtype=np.float32)[:, None]
+    centre = np.concatenate([(w - 1) / 2, (h - 1) / 2], axis=1)
+    return ((np.asarray(pixels_uv, dtype=np.float64) - centre) / w).astype(np.float32)
+
+
+def image_to_ground(camera_matrix: np.ndarray, undist_poly: np.ndarray, normalized: np.ndarray) -> np.ndarray:
+    """Per-point cameras: (N, 3, 4) matrices, (N, K) undistortion polys, (N, 2) normalized -> (N, 2) metres.
+
+    The devkit's ``image_to_ground``: undistort, then the inverse of the ground homography (columns 0, 1, 3).
+    Like the devkit (and unlike :func:`synloc_exp.geometry.ray_cast_to_ground`) rays that miss the pitch are
+    not flagged: the metric scores whatever point the homography gives.
+    """
+    n = np.asarray(normalized, dtype=np.float64)
+    r_img = np.sqrt((n**2).sum(-1))
+    angle = np.zeros_like(r_img)
+    for column in range(undist_poly.shape[1]):
+        angle = angle * r_img + undist_poly[:, column]
+    undistorted = n * (np.tan(angle) / np.maximum(r_img, 1e-12))[:, None]
+    homography_inv = np.linalg.inv(camera_matrix[:, :, [0, 1, 3]])
+    hom = np.concatenate([undistorted, np.ones((len(n), 1))], axis=1)
+    ground = np.einsum("nij,nj->ni", homography_inv, hom)
+    return ground[:, :2] / ground[:, 2:3]
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """Ground truth and detections in the order COCO evaluates them, as flat arrays.
+
+    Ground truths (G) are sorted by image (stable: file order within an image); detections (D) by image,
+    then by descending score (stable), capped at :data:`MAX_DETECTIONS` per image. Image indices refer to
+    ``image_ids`` (the ground truth's image ids, sorted).
+    """
+
+    image_ids: np.ndarray  # (I,) int64
+    gt_image: np.ndarray  # (G,) int64
+    gt_xy: np.ndarray  # (G, 2) float64
+    gt_ignore: np.ndarray  # (G,) bool
+    gt_index: np.ndarray  # (G,) index into gt["annotations"]
+    dt_image: np.ndarray  # (D,) int64
+    dt_score: np.ndarray  # (D,) float64
+    dt_xy: np.ndarray  # (D, 2) float64
+    dt_area_ignore: np.ndarray  # (D,) bool: ignored when unmatched
+    dt_index: np.ndarray  # (D,) index into the results list
+
+
+def _category_id(gt: Mapping, source: str) -> int:
+    categories = gt.get("categories") or [{"id": 1}]
+    ids = sorted({int(c["id"]) for c in categories})
+    if len(ids) != 1:
+        raise EvaluationInputError(f"{source}: categories: expected one category (person), got ids {ids}")
+    return ids[0]
+
+
+def _outside(area: np.ndarray, area_range: tuple[float, float]) -> np.ndarray:
+    return (area < area_range[0]) | (area > area_range[1])
+
+
+def result_areas(items: Sequence[Mapping], first: Mapping | None) -> np.ndarray:
+    """Detection areas as COCO's ``loadRes`` sets them (only the "all" range's ignore flag depends on it)."""
+    if first is not None and first.get("bbox"):
+        return np.asarray([r["bbox"][2] * r["bbox"][3] for r in items], dtype=np.float64)
+    if first is not None and "keypoints" in first:
+        out = []
+        for r in items:
+            kp = np.asarray(r["keypoints"], dtype=np.float64).reshape(-1, 3)
+            out.append(np.ptp(kp[:, 0]) * np.ptp(kp[:, 1]))
+        return np.asarray(out, dtype=np.float64)
+    return np.asarray([r.get("area", 0.0) for r in items], dtype=np.float64)
+
+
+def _stable_group_order(group: np.ndarray, key: np.ndarray | None = None) -> np.ndarray:
+    keys = (np.arange(len(group)), group) if key is None else (np.arange(len(group)), key, group)
+    return np.lexsort(keys)
+
+
+def prepare(
+    gt: Mapping,
+    results: Sequence[Mapping],
+    *,
+    position: str = POSITION_PITCH,
+    keypoint_index: int | None = None,
+    gt_source: str = "<ground truth>",
+    results_source: str = "<results>",
+    max_detections: int = MAX_DETECTIONS,
+) -> Prepared:
+    """Validate and flatten ground truth and detections (see :class:`Prepared`)."""
+    images = images_by_id(gt)
+    image_ids = np.asarray(sorted(images), dtype=np.int64)
+    index_of = {int(i): k for k, i in enumerate(image_ids)}
+    category = _category_id(gt, gt_source)
+
+    anns = [(k, a) for k, a in enumerate(gt["annotations"]) if a.get("category_id") == category]
+    for k, a in anns:
+        if a.get("image_id") not in index_of:
+            raise field_error(gt_source, annotation_where(k, a), a, "image_id", "the id of an image in images[]")
+        if a.get("iscrowd", 0):
+            raise field_error(
+                gt_source, annotation_where(k, a), a, "iscrowd", "0 (crowd annotations are not part of SynLoc)"
+            )
+    gt_items = [a for _, a in anns]
+    gt_all_index = np.asarray([k for k, _ in anns], dtype=np.int64)
+    gt_image = np.asarray([index_of[a["image_id"]] for a in gt_items], dtype=np.int64)
+    gt_xy = numeric_column(
+        gt_items,
+        "position_on_pitch",
+        2,
+        gt_source,
+        "[x, y] in metres",
+        lambda j, a: annotation_where(int(gt_all_index[j]), a),
+    )
+    # xtcocotools falls back to 0.53 * box area without 'area'; SynLoc's ground truth always has it.
+    gt_area = np.asarray(
+        [a["area"] if "area" in a else (a["bbox"][2] * a["bbox"][3] * 0.53 if "bbox" in a else 0.0) for a in gt_items],
+        dtype=np.float64,
+    )
+    order = _stable_group_order(gt_image)
+
+    check_image_ids(results, index_of, results_source, gt_source)
+    for k, r in enumerate(results):
+        if "category_id" not in r:
+            raise field_error(results_source, result_where(k, r), r, "category_id", f"{category} (person)")
+    kept = np.asarray([k for k, r in enumerate(results) if r["category_id"] == category], dtype=np.int64)
+    if len(kept) < len(results):
+        log.warning(
+            "%s: %d detection(s) of another category than %d are not evaluated",
+            results_source,
+            len(results) - len(kept),
+            category,
+        )
+    dt_items = [results[k] for k in kept]
+    dt_image = np.asarray([index_of[r["image_id"]] for r in dt_items], dtype=np.int64)
+    score = numeric_column(
+        dt_items, "score", None, results_source, "a finite number", lambda j, r: result_where(int(kept[j]), r)
+    )
+    dt_order = _stable_group_order(dt_image, -score)
+    dt_image, score, dt_index = dt_image[dt_order], score[dt_order], kept[dt_order]
+    rank = np.arange(len(dt_image)) - np.searchsorted(dt_image, dt_image, side="left")
+    keep = rank < max_detections
+    dt_image, score, dt_index = dt_image[keep], score[keep], dt_index[keep]
+    dt_items = [results[k] for k in dt_index]
+
+    dt_xy = detection_positions(
+        dt_items,
+        None if position == POSITION_PITCH else [images[int(image_ids[i])] for i in dt_image],
+        position=position,
+        keypoint_index=keypoint_index,
+        source=results_source,
+        where=lambda j, r: result_where(int(dt_index[j]), r),
+    )
+    return Prepared(
+        image_ids=image_ids,
+        gt_image=gt_image[order],
+        gt_xy=gt_xy[order],
+        gt_ignore=_outside(gt_area, AREA_ALL)[order],
+        gt_index=gt_all_index[order],
+        dt_image=dt_image,
+        dt_score=score,
+        dt_xy=dt_xy,
+        dt_area_ignore=_outside(result_areas(dt_items, results[0] if results else None), AREA_ALL),
+        dt_index=dt_index,
+    )
+
+
+def images_by_id(gt: Mapping) -> dict[int, Mapping]:
+    return {int(image["id"]): image for image in gt["images"]}
+
+
+def check_image_ids(results: Sequence[Mapping], image_ids, results_source: str, gt_source: str) -> None:
+    """Reject results whose ``image_id`` is missing or not an image of the ground truth (as COCO does)."""
+    known = set(image_ids)
+    unknown = sorted({r.get("image_id") for r in results} - known, key=repr)
+    if unknown:
+        shown = ", ".join(map(repr, unknown[:5])) + (", ..." if len(unknown) > 5 else "")
+        raise EvaluationInputError(
+            f"{results_source}: {len(unknown)} image_id value(s) not in the ground truth {gt_source}: {shown}"
+        )
+
+
+def detection_positions(
+    items: Sequence[Mapping],
+    images: Sequence[Mapping] | None,
+    *,
+    position: str = POSITION_PITCH,
+    keypoint_index: int | None = None,
+    source: str = "<results>",
+    where: Callable[[int, Mapping], str] = result_where,
+) -> np.ndarray:
+    """(D, 2) pitch positions of detections, taken as the devkit takes them.
+
+    ``position``: ``"position_on_pitch"`` (the field itself), ``"keypoint"`` (keypoint ``keypoint_index``
+    ray-cast to the ground) or ``"bbox"`` (the box bottom centre (x + w/2, y + h) ray-cast, the devkit's
+    ``BBoxLocSimCOCOeval``). ``images``: the COCO image entry of each detection (for the two ray casts).
+    """
+    n = len(items)
+    if position == POSITION_PITCH:
+        return numeric_column(items, "position_on_pitch", 2, source, "[x, y] in metres", where)
+    if n == 0:
+        return np.zeros((0, 2))
+    if images is None:
+        raise ValueError("detection_positions: ray casting needs the image entries")
+    if position == POSITION_KEYPOINT:
+        if keypoint_index is None or keypoint_index < 0:
+            raise ValueError(f"position_from_keypoint_index must be a keypoint index >= 0, got {keypoint_index}")
+        uv = keypoint_column(items, int(keypoint_index), source, where)
+    elif position == POSITION_BBOX:
+        box = numeric_column(items, "bbox", 4, source, "[x, y, w, h] in pixels", where)
+        uv = np.stack([box[:, 0] + box[:, 2] / 2, box[:, 1] + box[:, 3]], axis=1)
+    else:
+        raise ValueError(f"unknown position source {position!r}")
+    cameras = np.asarray([image["camera_matrix"] for image in images], dtype=np.float64).reshape(n, -1, 4)[:, :3]
+    polys = np.asarray([image["undist_poly"] for image in images], dtype=np.float64).reshape(n, -1)
+    width = np.asarray([image["width"] for image in images], dtype=np.float64)
+    height = np.asarray([image["height"] for image in images], dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xy = image_to_ground(cameras, polys, normalized_pixels_float32(uv, width, height))
+    bad = np.flatnonzero(~np.isfinite(xy).all(1))
+    if len(bad):
+        j = int(bad[0])
+        field = "keypoints" if position == POSITION_KEYPOINT else "bbox"
+        raise field_error(source, where(j, items[j]), items[j], field, "a point whose viewing ray meets the ground")
+    return xy
+
+
+def keypoint_column(
+    items: Sequence[Mapping], k: int, source: str, where: Callable[[int, Mapping], str] = result_where
+) -> np.ndarray:
+    """(D, 2) pixels of keypoint ``k`` of each item's ``keypoints`` (flat ``[u, v, s, ...]`` or nested)."""
+    expected = f"[u, v, s, ...] (flat or nested) with finite keypoint {k}"
+    try:
+        flat = np.asarray([item["keypoints"] for item in items], dtype=np.float64).reshape(len(items), -1)
+        if flat.shape[1] % 3 == 0 and flat.shape[1] >= 3 * (k + 1):
+            uv = flat[:, 3 * k : 3 * k + 2]
+            if np.isfinite(uv).all():
+                return uv
+    except (KeyError, TypeError, ValueError):
+        pass
+    for j, item in enumerate(items):
+        try:
+            kp = np.asarray(item["keypoints"], dtype=np.float64).reshape(-1)
+            ok = kp.size % 3 == 0 and kp.size >= 3 * (k + 1) and bool(np.isfinite(kp[3 * k : 3 * k + 2]).all())
+        except (KeyError, TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise field_error(source, where(j, item), item, "keypoints", expected)
+    # Every entry is valid on its own but they differ in length: take them one by one.
+    return np.asarray(
+        [np.asarray(item["keypoints"], dtype=np.float64).reshape(-1)[3 * k : 3 * k + 2] for item in items]
+    )
+
+
+def _segments(group: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per group id 0..count-1 of a sorted array: (start offsets, sizes)."""
+    sizes = np.bincount(group, minlength=count)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    return starts, sizes
+
+
+def greedy_match(
+    prep: Prepared, tau: float, thresholds: np.ndarray = LOCSIM_THRESHOLDS, max_elements: int = 4_000_000
+) -> np.ndarray:
+    """(T, D) index into the prepared ground truths (-1: unmatched) of each detection at each threshold.
+
+    COCO's greedy matching, vectorized over images and thresholds: detections take turns by score rank;
+    each takes the unmatched ground truth of highest LocSim >= threshold (the last one on ties, as COCO's
+    ``>=`` update does), non-ignored ground truths before ignored ones.
+    """
+    thresholds = np.minimum(np.asarray(thresholds, dtype=np.float64), 1 - 1e-10)
+    n_images = len(prep.image_ids)
+    T, D = len(thresholds), len(prep.dt_image)
+    out = np.full((T, D), -1, dtype=np.int64)
+    gt_start, gt_count = _segments(prep.gt_image, n_images)
+    dt_start, dt_count = _segments(prep.dt_image, n_images)
+    both = np.flatnonzero((gt_count > 0) & (dt_count > 0))
+    if len(both) == 0:
+        return out
+    g_max, d_max = int(gt_count[both].max()), int(dt_count[both].max())
+    # Bound the padded (images, detections, ground truths) block and the per-step (images, T, G) arrays.
+    chunk = max(1, max_elements // (g_max * max(d_max, T)))
+    for lo in range(0, len(both), chunk):
+        sel = both[lo : lo + chunk]
+        _match_chunk(prep, tau, thresholds, sel, gt_start[sel], gt_count[sel], dt_start[sel], dt_count[sel], out)
+    return out
+
+
+def _padded(start: np.ndarray, count: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    local = np.arange(width)[None, :]
+    valid = local < count[:, None]
+    return np.where(valid, start[:, None] + local, 0), valid
+
+
+def _match_chunk(prep, tau, thresholds, sel, gs, gc, ds, dc, out) -> None:
+    g_w, d_w = int(gc.max()), int(dc.max())
+    gi, g_valid = _padded(gs, gc, g_w)  # (B, G)
+    di, d_valid = _padded(ds, dc, d_w)  # (B, D)
+    gxy, dxy = prep.gt_xy[gi], prep.dt_xy[di]  # (B, G, 2), (B, D, 2)
+    # Same arithmetic as the devkit's meshgrid: (gx - dx)^2 + (gy - dy)^2.
+    dist2 = (gxy[:, None, :, 0] - dxy[:, :, None, 0]) ** 2
+    dist2 += (gxy[:, None, :, 1] - dxy[:, :, None, 1]) ** 2
+    sim = np.where(g_valid[:, None, :], locsim(dist2, tau), -np.inf)  # (B, D, G)
+    ignored = prep.gt_ignore[gi] & g_valid  # (B, G)
+    any_ignored = bool(ignored.any())
+    n_b = len(sel)
+    taken = np.zeros((n_b, len(thresholds), g_w), dtype=bool)
+    thr = thresholds[None, :, None]
+    rows = np.arange(n_b)[:, None]
+    cols = np.arange(len(thresholds))[None, :]
+    for d in range(d_w):
+        s = sim[:, d, None, :]  # (B, 1, G)
+        eligible = (s >= thr) & ~taken  # (B, T, G)
+        if any_ignored:
+            regular = eligible & ~ignored[:, None, :]
+            has_regular = regular.any(-1, keepdims=True)
+            eligible = np.where(has_regular, regular, eligible)
+        candidate = np.where(eligible, s, -np.inf)
+        pick = g_w - 1 - np.argmax(candidate[..., ::-1], axis=-1)  # (B, T): last index of the maximum
+        ok = eligible.any(-1) & d_valid[:, d, None]
+        taken[rows, cols, pick] |= ok
+        global_gt = gi[rows, pick]
+        active = np.flatnonzero(d_valid[:, d])
+        out[:, di[active, d]] = np.where(ok[active], global_gt[active], -1).T
+
+
+@dataclass(frozen=True)
+class Accumulated:
+    """COCO's accumulate for one area range and max-detections setting: (T, R), (T,), (T, R)."""
+
+    precision: np.ndarray
+    recall: np.ndarray
+    scores: np.ndarray
+
+
+def accumulate(
+    score: np.ndarray,
+    matched: np.ndarray,
+    dt_ignore: np.ndarray,
+    num_regular_gt: int,
+    any_evaluated: bool,
+    rec_thrs: np.ndarray = RECALL_THRESHOLDS,
+) -> Accumulated:
+    """COCO's precision/recall/score arrays from detections in COCO's concatenation order.
+
+    ``score`` (D,), ``matched``/``dt_ignore`` (T, D). ``-1`` everywhere when nothing was evaluated or no
+    ground truth counts, as in COCO.
+    """
+    T, R = matched.shape[0], len(rec_thrs)
+    precision, recall, scores = -np.ones((T, R)), -np.ones(T), -np.ones((T, R))
+    if not any_evaluated or num_regular_gt == 0:
+        return Accumulated(precision, recall, scores)
+    inds = np.argsort(-score, kind="mergesort")
+    sorted_scores = score[inds]
+    matched, dt_ignore = matched[:, inds], dt_ignore[:, inds]
+    tp_sum = np.cumsum(matched & ~dt_ignore, axis=1).astype(np.float64)
+    fp_sum = np.cumsum(~matched & ~dt_ignore, axis=1).astype(np.float64)
+    nd = tp_sum.shape[1]
+    for t in range(T):
+        tp, fp = tp_sum[t], fp_sum[t]
+        rc = tp / num_regular_gt
+        pr = tp / (fp + tp + np.spacing(1))
+        recall[t] = rc[-1] if nd else 0
+        pr = np.maximum.accumulate(pr[::-1])[::-1]
+        q, ss = np.zeros(R), np.zeros(R)
+        at = np.searchsorted(rc, rec_thrs, side="left")
+        inside = at < nd
+        q[inside] = pr[at[inside]]
+        ss[inside] = sorted_scores[at[inside]]
+        precision[t], scores[t] = q, ss
+    return Accumulated(precision, recall, scores)
+
+
+def _mean_valid(values: np.ndarray) -> float:
+    valid = values[values > -1]
+    return float(np.mean(valid)) if len(valid) else -1.0
+
+
+def summarize(
+    acc: Accumulated,
+    frame_accuracy: Callable[[float], float],
+    score_threshold: float | None,
+    iou_thrs: np.ndarray = LOCSIM_THRESHOLDS,
+    rec_thrs: np.ndarray = RECALL_THRESHOLDS,
+) -> dict:
+    """The devkit's statistics: COCO AP/AR at "all"/100 and ``summarize_locsim`` at LocSim 0.5."""
+    at50 = iou_thrs == 0.5
+    precision = np.squeeze(acc.precision[at50])
+    scores = np.squeeze(acc.scores[at50])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f1 = 2 * precision * rec_thrs / (precision + rec_thrs)
+    if score_threshold is None:
+        i = f1.argmax()
+        # midway to the next (lower) score; 0 when the best F1 is reached at the last recall point
+        threshold = (scores[i] + (scores[i + 1] if i + 1 < len(scores) else 0)) / 2
+    else:
+        threshold = score_threshold
+    i = np.searchsorted(-scores, -threshold, "right") - 1
+    return {
+        "map_locsim": _mean_valid(acc.precision),
+        "ap50_locsim": _mean_valid(acc.precision[np.where(iou_thrs == 0.5)[0]]),
+        "ap75_locsim": _mean_valid(acc.precision[np.where(iou_thrs == 0.75)[0]]),
+        "ar_locsim": _mean_valid(acc.recall),
+        "precision": float(precision[i]),
+        "recall": float(rec_thrs[i]),
+        "f1": float(f1[i]),
+        "score_threshold": float(threshold),
+        "frame_accuracy": float(frame_accuracy(threshold)),
+    }
+
+
+def _evaluate_prepared(prep: Prepared, tau: float, score_threshold: float | None) -> dict:
+    n_images = len(prep.image_ids)
+    match = greedy_match(prep, tau)
+    matched = match >= 0
+    dt_ignore = np.where(matched, prep.gt_ignore[np.maximum(match, 0)], prep.dt_area_ignore[None, :])
+    gt_count = np.bincount(prep.gt_image, minlength=n_images)
+    dt_count = np.bincount(prep.dt_image, minlength=n_images)
+    evaluated = (gt_count > 0) | (dt_count > 0)
+    acc = accumulate(prep.dt_score, matched, dt_ignore, int((~prep.gt_ignore).sum()), bool(evaluated.any()))
+    at50 = int(np.flatnonzero(LOCSIM_THRESHOLDS == 0.5)[0])
+
+    def frame_accuracy(threshold: float) -> float:
+        # The devkit counts, per image with ground truth or detections, the matched detections scoring
+        # above the threshold, and calls the frame right when that equals the number of ground truths.
+        hits = np.bincount(prep.dt_image[matched[at50] & (prep.dt_score > threshold)], minlength=n_images)
+        total = int(evaluated.sum())
+        return float(((hits == gt_count) & evaluated).sum() / total) if total else float("nan")
+
+    stats = summarize(acc, frame_accuracy, score_threshold)
+    stats["num_gt"] = float(len(prep.gt_image))
+    stats["num_detections"] = float(len(prep.dt_image))
+    return stats
+
+
+def _position_mode(position_from_keypoint_index: int | None, bbox: bool) -> tuple[str, int | None]:
+    if bbox:
+        return POSITION_BBOX, None
+    if position_from_keypoint_index is None:
+        return POSITION_PITCH, None
+    return POSITION_KEYPOINT, int(position_from_keypoint_index)
+
+
+def _evaluate(
+    gt,
+    results,
+    *,
+    tau: float,
+    score_threshold: float | None,
+    position_from_keypoint_index: int | None,
+    bbox: bool,
+    backend: str,
+) -> dict[str, float]:
+    if tau <= 0:
+        raise ValueError(f"tau must be a positive distance in metres, got {tau}")
+    gt_data, gt_source = load_gt(gt)
+    items, source = load_results(results)
+    position, k = _position_mode(position_from_keypoint_index, bbox)
+    if backend == "pycocotools":
+        from synloc_exp.evaluation.cocoeval import evaluate_locsim_pycocotools
+
+        return evaluate_locsim_pycocotools(
+            gt_data,
+            items,
+            tau=tau,
+            score_threshold=score_threshold,
+            position=position,
+            keypoint_index=k,
+            gt_source=gt_source,
+            results_source=source,
+        )
+    if backend != "vectorized":
+        raise ValueError(f"backend must be 'vectorized' or 'pycocotools', got {backend!r}")
+    prep = prepare(gt_data, items, position=position, keypoint_index=k, gt_source=gt_source, results_source=source)
+    return _evaluate_prepared(prep, tau, score_threshold)
+
+
+def evaluate_locsim(
+    gt,
+    results,
+    *,
+    tau: float = 1.0,
+    score_threshold: float | None = None,
+    position_from_keypoint_index: int | None = None,
+    backend: str = "vectorized",
+) -> dict[str, float]:
+    """mAP-LocSim and the devkit's thresholded statistics, equal to ``sskit.coco.LocSimCOCOeval``.
+
+    ``gt``: an annotation file path or a loaded COCO dict. ``results``: a json file path or a list of
+    ``{image_id, category_id, score, position_on_pitch | keypoints}``. ``position_from_keypoint_index``: take
+    the position by ray casting that keypoint (flat ``[u, v, s, ...]`` or nested) instead of
+    ``position_on_pitch``. ``score_threshold``: None picks the best-F1 threshold as the devkit does.
+
+    Returns :data:`LOCSIM_KEYS` as floats: ``map_locsim`` (AP over LocSim 0.50:0.05:0.95), ``ap50_locsim``,
+    ``ap75_locsim``, ``ar_locsim`` (AR at 100 detections), and at LocSim 0.5 and the threshold
+    ``precision``, ``recall``, ``f1``, ``score_threshold``, ``frame_accuracy``; plus ``num_gt`` and
+    ``num_detections`` (evaluated, after the 100-per-image cap). ``backend="pycocotools"`` runs the slower
+    loop-based evaluator built on pycocotools (same numbers).
+    """
+    return _evaluate(
+        gt,
+        results,
+        tau=tau,
+        score_threshold=score_threshold,
+        position_from_keypoint_index=position_from_keypoint_index,
+        bbox=False,
+        backend=backend,
+    )
+
+
+def evaluate_bbox_surrogate(
+    gt, results, *, tau: float = 1.0, score_threshold: float | None = None, backend: str = "vectorized"
+) -> dict[str, float]:
+    """The "bbox surrogate" baseline: position = box bottom centre ray-cast (``BBoxLocSimCOCOeval``)."""
+    return _evaluate(
+        gt,
+        results,
+        tau=tau,
+        score_threshold=score_threshold,
+        position_from_keypoint_index=None,
+        bbox=True,
+        backend=backend,
+    )
+
+
+def match_locsim(
+    gt,
+    results,
+    *,
+    tau: float = 1.0,
+    locsim_threshold: float = 0.5,
+    position_from_keypoint_index: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The metric's matching at one LocSim threshold: ``(result_index (M,), annotation_index (M,))``.
+
+    Indices refer to the results list and to ``gt["annotations"]``; only the 100 best-scoring detections of
+    each image take part, as in the metric.
+    """
+    gt_data, gt_source = load_gt(gt)
+    items, source = load_results(results)
+    position, k = _position_mode(position_from_keypoint_index, False)
+    prep = prepare(gt_data, items, position=position, keypoint_index=k, gt_source=gt_source, results_source=source)
+    match = greedy_match(prep, tau, np.asarray([locsim_threshold]))[0]
+    hit = match >= 0
+    return prep.dt_index[hit], prep.gt_index[match[hit]]
+
+
+def metrics_table(rows: Mapping[str, Mapping[str, Any]], keys: Sequence[str]) -> str:
+    """A fixed-width text table: one row per named metrics dict, one column per key."""
+    name_w = max([len(n) for n in rows] + [4])
+    widths = [max(len(k), 8) for k in keys]
+    lines = [" ".join([f"{'':<{name_w}}"] + [f"{k:>{w}}" for k, w in zip(keys, widths, strict=True)])]
+    for name, metrics in rows.items():
+        cells = []
+        for key, w in zip(keys, widths, strict=True):
+            value = metrics.get(key)
+            cells.append(f"{'-':>{w}}" if value is None else f"{float(value):>{w}.4f}")
+        lines.append(" ".join([f"{name:<{name_w}}"] + cells))
+    return "\n".join(lines)
