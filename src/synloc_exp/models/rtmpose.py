@@ -52,6 +52,19 @@ class RTMPose(nn.Module):
         if w % STRIDE or h % STRIDE or w <= 0 or h <= 0:
             raise ValueError(f"RTMPose: input_size (w, h) must be positive multiples of {STRIDE}, got {input_size}")
         self.input_size = (w, h)
+        # The constructor arguments, stored in training checkpoints so inference can rebuild the network.
+        self.config = {
+            "deepen_factor": float(deepen_factor),
+            "widen_factor": float(widen_factor),
+            "num_keypoints": int(num_keypoints),
+            "input_size": [w, h],
+            "simcc_split_ratio": float(simcc_split_ratio),
+            "hidden_dims": int(hidden_dims),
+            "s": int(s),
+            "expansion_factor": float(expansion_factor),
+            "expand_ratio": float(expand_ratio),
+            "channel_attention": bool(channel_attention),
+        }
         self.num_keypoints = num_keypoints
         self.simcc_split_ratio = float(simcc_split_ratio)
         self.backbone = CSPNeXt(

@@ -1,0 +1,544 @@
+"""Top-down person crops for the pose model: geometry, the on-disk crop cache, augmentation, datasets.
+
+Crop geometry follows mmpose's top-down pipeline: a ground-truth box ``[x, y, w, h]`` becomes a centre and a
+``scale`` (w, h) padded by 1.25 and stretched to the input aspect; an affine warp maps the centre to
+``(W / 2, H / 2)`` and the scaled box onto the ``W x H`` input. All geometry is in frame pixels and composed
+as 2x3 matrices, so the cache, the augmentation and decoding share one convention.
+
+The cache cuts every person once from its frame, with a margin around the padded box for the scale,
+shift and rotation augmentations, at a fixed size, and stores the crops as JPEG bytes in one file beside an
+index (``.npz``) of the geometry, keypoints, world positions and cameras. A training epoch reads only the
+small crops; it never decodes a full frame. The cache key is the split's dataset fingerprint plus the crop
+settings, so changed data or settings build a new cache and an interrupted build leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import tempfile
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import lightning as L
+import numpy as np
+import torch
+from filelock import FileLock
+from torch.utils.data import Dataset
+
+from synloc_exp.io import config_hash, read_json, write_json
+
+log = logging.getLogger(__name__)
+
+CACHE_VERSION = 1
+NUM_KEYPOINTS = 2
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Geometry (vectorized numpy, float64)
+# ----------------------------------------------------------------------------------------------------------
+def box_to_center_scale(boxes_xywh: np.ndarray, aspect: float, padding: float = 1.25) -> tuple[np.ndarray, ...]:
+    """(N, 4) boxes ``[x, y, w, h]`` -> centre (N, 2), scale (N, 2) padded and widened/heightened to
+    ``scale_w / scale_h == aspect`` (mmpose's ``bbox_xyxy2cs`` + ``fix_aspect_ratio``)."""
+    boxes = np.asarray(boxes_xywh, dtype=np.float64).reshape(-1, 4)
+    center = boxes[:, :2] + boxes[:, 2:] * 0.5
+    scale = boxes[:, 2:] * padding
+    w, h = scale[:, 0], scale[:, 1]
+    wide = w > h * aspect
+    scale = np.stack([np.where(wide, w, h * aspect), np.where(wide, w / aspect, h)], axis=1)
+    # A degenerate box still gets a crop (a pixel-sized one), so every annotation has a crop.
+    return center, np.maximum(scale, [aspect, 1.0])
+
+
+def warp_matrices(
+    center: np.ndarray,
+    scale: np.ndarray,
+    output_size: Sequence[int],
+    rotation_deg: np.ndarray | None = None,
+    flip: np.ndarray | None = None,
+) -> np.ndarray:
+    """(N, 2) centres and (N, 2) scales (frame px) -> (N, 2, 3) affine matrices frame -> output pixels.
+
+    The centre goes to ``(W / 2, H / 2)``, ``scale`` spans the output, the content is rotated by
+    ``rotation_deg`` (counter-clockwise in the image) and, where ``flip``, mirrored as ``x -> W - 1 - x``
+    (the same mapping as flipping the output array).
+    """
+    center = np.asarray(center, dtype=np.float64).reshape(-1, 2)
+    scale = np.asarray(scale, dtype=np.float64).reshape(-1, 2)
+    n = len(center)
+    out_w, out_h = float(output_size[0]), float(output_size[1])
+    theta = np.deg2rad(np.zeros(n) if rotation_deg is None else np.asarray(rotation_deg, dtype=np.float64))
+    sx, sy = out_w / scale[:, 0], out_h / scale[:, 1]
+    cos, sin = np.cos(theta), np.sin(theta)
+    m = np.zeros((n, 2, 3))
+    # out = R(theta) @ diag(sx, sy) @ (p - c) + (W/2, H/2); image y points down, so "counter-clockwise on
+    # screen" is the matrix [[cos, sin], [-sin, cos]].
+    m[:, 0, 0], m[:, 0, 1] = cos * sx, sin * sy
+    m[:, 1, 0], m[:, 1, 1] = -sin * sx, cos * sy
+    m[:, :, 2] = np.array([out_w / 2, out_h / 2]) - np.einsum("nij,nj->ni", m[:, :, :2], center)
+    if flip is not None:
+        f = np.asarray(flip, dtype=bool)
+        m[f, 0, :] *= -1
+        m[f, 0, 2] += out_w - 1
+    return m
+
+
+def invert_affine(m: np.ndarray) -> np.ndarray:
+    """(..., 2, 3) -> (..., 2, 3) inverse affine maps."""
+    a = np.linalg.inv(m[..., :2])
+    return np.concatenate([a, -np.einsum("...ij,...j->...i", a, m[..., 2])[..., None]], axis=-1)
+
+
+def compose_affine(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
+    """(..., 2, 3) x (..., 2, 3) -> the map ``outer(inner(p))``."""
+    a = outer[..., :2] @ inner[..., :2]
+    t = np.einsum("...ij,...j->...i", outer[..., :2], inner[..., 2]) + outer[..., 2]
+    return np.concatenate([a, t[..., None]], axis=-1)
+
+
+def apply_affine(m: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(N, 2, 3) maps applied to (N, K, 2) points -> (N, K, 2)."""
+    return np.einsum("nij,nkj->nki", m[..., :2], points) + m[:, None, :, 2]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The crop cache
+# ----------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class CropSettings:
+    """How crops are cut: network input (w, h), box padding, cache margin and cache pixel density.
+
+    The cache holds ``margin`` times the padded box, at ``density`` cache pixels per input pixel at scale 1.
+    """
+
+    input_size: tuple[int, int] = (96, 128)
+    padding: float = 1.25
+    margin: float = 1.6
+    density: float = 1.0
+    jpeg_quality: int = 95
+
+    def __post_init__(self) -> None:
+        if len(self.input_size) != 2 or min(self.input_size) <= 0:
+            raise ValueError(f"CropSettings.input_size must be (w, h) > 0, got {self.input_size}")
+        if self.padding <= 0 or self.margin < 1 or self.density <= 0:
+            raise ValueError(
+                f"CropSettings: padding > 0, margin >= 1 and density > 0 expected, got {self.padding}, "
+                f"{self.margin}, {self.density}"
+            )
+        object.__setattr__(self, "input_size", (int(self.input_size[0]), int(self.input_size[1])))
+
+    @property
+    def aspect(self) -> float:
+        return self.input_size[0] / self.input_size[1]
+
+    @property
+    def cache_size(self) -> tuple[int, int]:
+        w, h = self.input_size
+        return (round(w * self.margin * self.density), round(h * self.margin * self.density))
+
+
+@dataclass
+class CropCache:
+    """A built cache: per-crop arrays (index order) and the JPEG blob, read lazily."""
+
+    path: Path
+    settings: CropSettings
+    arrays: dict[str, np.ndarray] = field(repr=False)
+
+    def __len__(self) -> int:
+        return len(self.arrays["ann_id"])
+
+    def read(self, index: int) -> np.ndarray:
+        """The cached crop ``index`` as (Hc, Wc, 3) uint8 RGB."""
+        start, length = int(self.arrays["offset"][index]), int(self.arrays["length"][index])
+        with open(self.path / "crops.bin", "rb") as handle:
+            handle.seek(start)
+            data = np.frombuffer(handle.read(length), dtype=np.uint8)
+        bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ValueError(f"{self.path / 'crops.bin'}: crop {index} is not a readable JPEG (delete the cache)")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+    def coco(self) -> dict[str, Any]:
+        """Ground truth of the cached split as a COCO dict (every annotation has a crop)."""
+        a = self.arrays
+        images = [
+            {
+                "id": int(image_id),
+                "width": int(a["image_width"][i]),
+                "height": int(a["image_height"][i]),
+                "camera_matrix": a["image_camera_matrix"][i].tolist(),
+                "dist_poly": a["image_dist_poly"][i].tolist(),
+                "undist_poly": a["image_undist_poly"][i].tolist(),
+                "file_name": str(a["image_file_name"][i]),
+            }
+            for i, image_id in enumerate(a["image_id_list"])
+        ]
+        annotations = [
+            {
+                "id": int(a["ann_id"][i]),
+                "image_id": int(a["image_id"][i]),
+                "category_id": 1,
+                "bbox": a["bbox"][i].tolist(),
+                "area": float(a["area"][i]),
+                "iscrowd": 0,
+                "keypoints": a["keypoints"][i].reshape(-1).tolist(),
+                "position_on_pitch": a["position_on_pitch"][i].tolist(),
+            }
+            for i in range(len(self))
+        ]
+        return {"images": images, "annotations": annotations, "categories": [{"id": 1, "name": "person"}]}
+
+
+def cache_key(fingerprint: str, settings: CropSettings) -> str:
+    return config_hash({"fingerprint": fingerprint, "settings": asdict(settings), "version": CACHE_VERSION})
+
+
+def build_crop_cache(dataset, cache_root: str | os.PathLike, fingerprint: str, settings: CropSettings) -> CropCache:
+    """Cut (once) or open the crop cache of a :class:`~synloc_exp.data.SynLocDataset` split.
+
+    The cache lives in ``cache_root/pose_crops/<split>-<key>``; concurrent builders wait on a file lock and
+    a build writes into a temporary folder renamed into place only when complete.
+    """
+    root = Path(cache_root) / "pose_crops"
+    path = root / f"{dataset.split}-{cache_key(fingerprint, settings)}"
+    root.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(path) + ".lock"):
+        if not (path / "index.npz").is_file():
+            tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=root))
+            try:
+                _cut_crops(dataset, tmp, settings)
+                write_json(tmp / "meta.json", {"fingerprint": fingerprint, "settings": asdict(settings)})
+                if path.exists():
+                    shutil.rmtree(path)
+                os.replace(tmp, path)
+            except BaseException:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
+            log.info("pose crop cache built: %s", path)
+    return open_crop_cache(path)
+
+
+def open_crop_cache(path: str | os.PathLike) -> CropCache:
+    path = Path(path)
+    meta = read_json(path / "meta.json")
+    settings = CropSettings(**{**meta["settings"], "input_size": tuple(meta["settings"]["input_size"])})
+    with np.load(path / "index.npz", allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    return CropCache(path, settings, arrays)
+
+
+def _cut_crops(dataset, out: Path, settings: CropSettings) -> None:
+    cache_w, cache_h = settings.cache_size
+    rows: dict[str, list] = {
+        k: []
+        for k in (
+            "ann_id",
+            "image_id",
+            "bbox",
+            "area",
+            "keypoints",
+            "position_on_pitch",
+            "center",
+            "scale",
+            "cache_from_frame",
+            "offset",
+            "length",
+        )
+    }
+    images: dict[str, list] = {
+        k: []
+        for k in (
+            "image_id_list",
+            "image_width",
+            "image_height",
+            "image_camera_matrix",
+            "image_dist_poly",
+            "image_undist_poly",
+            "image_file_name",
+        )
+    }
+    offset = 0
+    with open(out / "crops.bin", "wb") as blob:
+        for index in range(len(dataset)):
+            meta = dataset.meta(index)
+            images["image_id_list"].append(meta["image_id"])
+            images["image_width"].append(meta["width"])
+            images["image_height"].append(meta["height"])
+            images["image_camera_matrix"].append(meta["camera_matrix"])
+            images["image_dist_poly"].append(meta["dist_poly"])
+            images["image_undist_poly"].append(meta["undist_poly"])
+            images["image_file_name"].append(meta["file_name"])
+            anns = meta["annotations"]
+            if not anns:
+                continue
+            frame = dataset.read_image(index)
+            boxes = np.array([a["bbox"] for a in anns], dtype=np.float64)
+            center, scale = box_to_center_scale(boxes, settings.aspect, settings.padding)
+            matrices = warp_matrices(center, scale * settings.margin, (cache_w, cache_h))
+            for ann, c, s, m in zip(anns, center, scale, matrices, strict=True):
+                crop = cv2.warpAffine(frame, m, (cache_w, cache_h), flags=cv2.INTER_LINEAR)
+                ok, encoded = cv2.imencode(
+                    ".jpg", cv2.cvtColor(crop, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, settings.jpeg_quality]
+                )
+                if not ok:
+                    raise RuntimeError(f"could not encode the crop of annotation {ann['id']}")
+                data = encoded.tobytes()
+                blob.write(data)
+                rows["offset"].append(offset)
+                rows["length"].append(len(data))
+                offset += len(data)
+                rows["ann_id"].append(ann["id"])
+                rows["image_id"].append(meta["image_id"])
+                rows["bbox"].append(ann["bbox"])
+                rows["area"].append(ann.get("area", ann["bbox"][2] * ann["bbox"][3]))
+                rows["keypoints"].append(np.asarray(ann["keypoints"], dtype=np.float64).reshape(-1, 3))
+                rows["position_on_pitch"].append(ann["position_on_pitch"])
+                rows["center"].append(c)
+                rows["scale"].append(s)
+                rows["cache_from_frame"].append(m)
+    arrays = {
+        "ann_id": np.asarray(rows["ann_id"], dtype=np.int64),
+        "image_id": np.asarray(rows["image_id"], dtype=np.int64),
+        "bbox": np.asarray(rows["bbox"], dtype=np.float64).reshape(-1, 4),
+        "area": np.asarray(rows["area"], dtype=np.float64),
+        "keypoints": np.asarray(rows["keypoints"], dtype=np.float64).reshape(-1, NUM_KEYPOINTS, 3),
+        "position_on_pitch": np.asarray(rows["position_on_pitch"], dtype=np.float64).reshape(-1, 2),
+        "center": np.asarray(rows["center"], dtype=np.float64).reshape(-1, 2),
+        "scale": np.asarray(rows["scale"], dtype=np.float64).reshape(-1, 2),
+        "cache_from_frame": np.asarray(rows["cache_from_frame"], dtype=np.float64).reshape(-1, 2, 3),
+        "offset": np.asarray(rows["offset"], dtype=np.int64),
+        "length": np.asarray(rows["length"], dtype=np.int64),
+        "image_id_list": np.asarray(images["image_id_list"], dtype=np.int64),
+        "image_width": np.asarray(images["image_width"], dtype=np.int64),
+        "image_height": np.asarray(images["image_height"], dtype=np.int64),
+        "image_camera_matrix": np.asarray(images["image_camera_matrix"], dtype=np.float64).reshape(-1, 3, 4),
+        "image_dist_poly": np.asarray(images["image_dist_poly"], dtype=np.float64),
+        "image_undist_poly": np.asarray(images["image_undist_poly"], dtype=np.float64),
+        "image_file_name": np.asarray(images["image_file_name"], dtype=str),
+    }
+    np.savez(out / "index.npz", **arrays)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Augmentation
+# ----------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class AugmentSettings:
+    """Training augmentation (mmpose's RTMPose pipeline without RandomHalfBody).
+
+    Geometric draws are truncated normals on [-1, 1] as mmpose's RandomBBoxTransform: shift by
+    ``shift_factor * scale`` (probability ``shift_prob``), scale in ``scale_range``, rotation up to
+    ``rotate_factor`` degrees (``rotate_prob``), horizontal flip (``flip_prob``). Photometric distortion
+    (brightness, contrast, saturation, hue), blur (``blur_prob``), and CoarseDropout of one hole with sides
+    in ``dropout_size`` of the crop (``dropout_prob``).
+    """
+
+    flip_prob: float = 0.5
+    shift_factor: float = 0.16
+    shift_prob: float = 0.3
+    scale_range: tuple[float, float] = (0.75, 1.25)
+    rotate_factor: float = 30.0
+    rotate_prob: float = 0.6
+    color_prob: float = 0.5
+    brightness_delta: float = 32.0
+    contrast_range: tuple[float, float] = (0.5, 1.5)
+    saturation_range: tuple[float, float] = (0.5, 1.5)
+    hue_delta: float = 18.0
+    blur_prob: float = 0.1
+    dropout_prob: float = 0.5
+    dropout_size: tuple[float, float] = (0.2, 0.4)
+
+
+def _truncnorm(rng: np.random.Generator, size: int) -> np.ndarray:
+    out = rng.standard_normal(size)
+    bad = np.abs(out) > 1
+    while bad.any():
+        out[bad] = rng.standard_normal(int(bad.sum()))
+        bad = np.abs(out) > 1
+    return out
+
+
+def random_box_transform(
+    rng: np.random.Generator, center: np.ndarray, scale: np.ndarray, aug: AugmentSettings
+) -> tuple[np.ndarray, np.ndarray, float, bool]:
+    """One draw of (centre (2,), scale (2,), rotation degrees, flip) around a crop's centre and scale."""
+    draws = _truncnorm(rng, 4)
+    shift, s, r = draws[:2], draws[2], draws[3]
+    if rng.random() < aug.shift_prob:
+        center = center + shift * aug.shift_factor * scale
+    lo, hi = aug.scale_range
+    scale = scale * ((hi + lo) / 2 + s * (hi - lo) / 2)
+    rotation = float(r * aug.rotate_factor) if rng.random() < aug.rotate_prob else 0.0
+    return center, scale, rotation, bool(rng.random() < aug.flip_prob)
+
+
+def photometric(rng: np.random.Generator, image: np.ndarray, aug: AugmentSettings) -> np.ndarray:
+    """Colour distortion, blur and CoarseDropout on an (H, W, 3) uint8 RGB crop."""
+    out = image
+    if rng.random() < aug.color_prob:
+        img = out.astype(np.float32)
+        img += rng.uniform(-aug.brightness_delta, aug.brightness_delta)
+        img = (img - 128.0) * rng.uniform(*aug.contrast_range) + 128.0
+        hsv = cv2.cvtColor(np.clip(img, 0, 255).astype(np.uint8), cv2.COLOR_RGB2HSV).astype(np.float32)
+        hsv[..., 1] *= rng.uniform(*aug.saturation_range)
+        # OpenCV's 8-bit hue spans 0..180 (2 degrees per unit).
+        hsv[..., 0] = (hsv[..., 0] + rng.uniform(-aug.hue_delta, aug.hue_delta) / 2) % 180
+        out = cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8), cv2.COLOR_HSV2RGB)
+    if rng.random() < aug.blur_prob:
+        out = cv2.GaussianBlur(out, (3, 3), 0) if rng.random() < 0.5 else cv2.medianBlur(out, 3)
+    if rng.random() < aug.dropout_prob:
+        h, w = out.shape[:2]
+        hole_h = max(int(h * rng.uniform(*aug.dropout_size)), 1)
+        hole_w = max(int(w * rng.uniform(*aug.dropout_size)), 1)
+        y, x = int(rng.integers(0, h - hole_h + 1)), int(rng.integers(0, w - hole_w + 1))
+        out = out.copy() if out is image else out
+        out[y : y + hole_h, x : x + hole_w] = 0
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Dataset
+# ----------------------------------------------------------------------------------------------------------
+class PoseCropDataset(Dataset):
+    """Network inputs from a :class:`CropCache`.
+
+    ``ds[i]`` is a dict of tensors: ``image`` (3, H, W) uint8 RGB, ``keypoints`` (K, 2) input pixels,
+    ``visible`` (K,) 1.0 where the keypoint is annotated visible and inside the input, ``crop_to_frame``
+    (2, 3) float64 (input pixels -> frame pixels), ``index`` (the crop's index in the cache).
+    With ``augment=None`` the crop is the plain padded box (evaluation).
+    """
+
+    def __init__(self, cache: CropCache, augment: AugmentSettings | None = None) -> None:
+        self.cache = cache
+        self.augment = augment
+        self.input_size = cache.settings.input_size
+
+    def __len__(self) -> int:
+        return len(self.cache)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        a = self.cache.arrays
+        center, scale = a["center"][index], a["scale"][index]
+        rotation, flip = 0.0, False
+        image = self.cache.read(index)
+        rng = None
+        if self.augment is not None:
+            # Drawn from torch's RNG so seeding, epochs and dataloader workers give distinct, reproducible draws.
+            rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()))
+            center, scale, rotation, flip = random_box_transform(rng, center, scale, self.augment)
+        frame_to_input = warp_matrices(center[None], scale[None], self.input_size, [rotation], [flip])[0]
+        cache_to_input = compose_affine(frame_to_input, invert_affine(a["cache_from_frame"][index]))
+        crop = cv2.warpAffine(image, cache_to_input, self.input_size, flags=cv2.INTER_LINEAR)
+        if rng is not None:
+            crop = photometric(rng, crop, self.augment)
+        keypoints = a["keypoints"][index]
+        points = apply_affine(frame_to_input[None], keypoints[None, :, :2])[0]
+        w, h = self.input_size
+        inside = (points[:, 0] >= 0) & (points[:, 0] <= w - 1) & (points[:, 1] >= 0) & (points[:, 1] <= h - 1)
+        visible = (keypoints[:, 2] > 0) & inside
+        return {
+            "image": torch.from_numpy(np.ascontiguousarray(crop.transpose(2, 0, 1))),
+            "keypoints": torch.from_numpy(points.astype(np.float32)),
+            "visible": torch.from_numpy(visible.astype(np.float32)),
+            "crop_to_frame": torch.from_numpy(invert_affine(frame_to_input)),
+            "index": torch.tensor(index, dtype=torch.int64),
+        }
+
+
+class PoseDataModule(L.LightningDataModule):
+    """Crop caches and loaders of the train / val / test splits of one SynLoc root.
+
+    Args:
+        root: the dataset root (``annotations/<split>.json``, ``<split>/NNNNNN.jpg``).
+        cache_dir: where ``pose_crops/`` caches live.
+        train_split, val_split, test_split: split names (``None`` skips one).
+        scale, images_root: as :class:`~synloc_exp.data.SynLocDataset` (the full-HD variant).
+        input_size, padding, margin, density, jpeg_quality: :class:`CropSettings`.
+        augment: keyword arguments of :class:`AugmentSettings` (``None``: no training augmentation).
+        batch_size, val_batch_size, num_workers: loader settings.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        cache_dir: str | os.PathLike,
+        train_split: str | None = "train",
+        val_split: str | None = "val",
+        test_split: str | None = "test",
+        scale: float = 1.0,
+        images_root: str | os.PathLike | None = None,
+        input_size: Sequence[int] = (96, 128),
+        padding: float = 1.25,
+        margin: float = 1.6,
+        density: float = 1.0,
+        jpeg_quality: int = 95,
+        augment: dict[str, Any] | None = None,
+        batch_size: int = 64,
+        val_batch_size: int | None = None,
+        num_workers: int = 0,
+    ) -> None:
+        super().__init__()
+        self.root = Path(root)
+        self.cache_dir = Path(cache_dir)
+        self.splits = {"train": train_split, "val": val_split, "test": test_split}
+        self.scale = float(scale)
+        self.images_root = images_root
+        self.settings = CropSettings(tuple(input_size), padding, margin, density, jpeg_quality)
+        self.augment = None if augment is None else _augment_settings(augment)
+        self.batch_size = batch_size
+        self.val_batch_size = val_batch_size or batch_size
+        self.num_workers = num_workers
+        self.caches: dict[str, CropCache] = {}
+
+    def cache(self, stage: str) -> CropCache:
+        """The crop cache of ``stage`` ("train", "val" or "test"), built on first use."""
+        if stage not in self.caches:
+            from synloc_exp.data import SynLocDataset, dataset_fingerprint
+
+            split = self.splits.get(stage)
+            if split is None:
+                raise ValueError(f"PoseDataModule: no split configured for stage {stage!r}")
+            dataset = SynLocDataset(self.root, split, scale=self.scale, images_root=self.images_root)
+            fingerprint = dataset_fingerprint(self.root, split, images_root=self.images_root)
+            self.caches[stage] = build_crop_cache(dataset, self.cache_dir, fingerprint, self.settings)
+        return self.caches[stage]
+
+    def setup(self, stage: str | None = None) -> None:
+        wanted = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",)}.get(stage or "fit", ())
+        for name in wanted:
+            if self.splits.get(name):
+                self.cache(name)
+
+    def _loader(self, stage: str, train: bool) -> torch.utils.data.DataLoader:
+        dataset = PoseCropDataset(self.cache(stage), self.augment if train else None)
+        return torch.utils.data.DataLoader(
+            dataset,
+            batch_size=self.batch_size if train else self.val_batch_size,
+            shuffle=train,
+            drop_last=train and len(dataset) > self.batch_size,
+            num_workers=self.num_workers,
+            persistent_workers=self.num_workers > 0,
+        )
+
+    def train_dataloader(self):
+        return self._loader("train", True)
+
+    def val_dataloader(self):
+        return self._loader("val", False)
+
+    def test_dataloader(self):
+        return self._loader("test", False)
+
+
+def _augment_settings(augment: dict[str, Any]) -> AugmentSettings:
+    known = set(AugmentSettings.__dataclass_fields__)
+    unknown = sorted(set(augment) - known)
+    if unknown:
+        raise ValueError(f"pose augment: unknown keys {unknown}; expected some of {sorted(known)}")
+    values = {k: v if isinstance(v, str) or not isinstance(v, Sequence) else tuple(v) for k, v in augment.items()}
+    return AugmentSettings(**values)

@@ -1,0 +1,115 @@
+"""Pose inference for the pipeline: every box of many frames in chunked, batched forward passes.
+
+``estimate(model, frames, boxes)`` cuts one top-down crop per box (padding 1.25, the network's aspect),
+runs the network over all crops of all frames in chunks of ``batch_size`` (with flip test), decodes the
+SimCC logits and maps the keypoints back to frame pixels through each crop's inverse affine.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from synloc_exp.models.rtmpose import RTMPose
+from synloc_exp.models.simcc import SimCCCodec, flip_average
+from synloc_exp.pose.data import apply_affine, box_to_center_scale, invert_affine, warp_matrices
+
+
+def load_pose_net(checkpoint_path: str | os.PathLike, use_ema: bool = True) -> RTMPose:
+    """An :class:`RTMPose` in eval mode from a ``train_pose`` checkpoint (its EMA weights when present)."""
+    path = Path(checkpoint_path)
+    if not path.is_file():
+        raise FileNotFoundError(f"pose checkpoint not found: {path}")
+    checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    if "net_config" not in checkpoint:
+        raise ValueError(f"{path}: not a train_pose checkpoint (no 'net_config' entry)")
+    net = RTMPose(**checkpoint["net_config"])
+    state = checkpoint["state_dict"]
+    prefix = "ema_net." if use_ema and any(k.startswith("ema_net.") for k in state) else "net."
+    net.load_state_dict({k.removeprefix(prefix): v for k, v in state.items() if k.startswith(prefix)})
+    return net.eval()
+
+
+def crop_boxes(
+    frame: np.ndarray, boxes_xywh: np.ndarray, input_size: Sequence[int], padding: float = 1.25
+) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W, 3) frame and (N, 4) boxes -> crops (N, h, w, 3) uint8 and crop -> frame affines (N, 2, 3)."""
+    w, h = int(input_size[0]), int(input_size[1])
+    center, scale = box_to_center_scale(boxes_xywh, w / h, padding)
+    matrices = warp_matrices(center, scale, (w, h))
+    crops = np.empty((len(matrices), h, w, 3), dtype=np.uint8)
+    for i, m in enumerate(matrices):
+        crops[i] = cv2.warpAffine(frame, m, (w, h), flags=cv2.INTER_LINEAR)
+    return crops, invert_affine(matrices)
+
+
+@torch.no_grad()
+def estimate(
+    model: nn.Module,
+    frames: Sequence[np.ndarray],
+    boxes: Sequence[np.ndarray],
+    batch_size: int = 64,
+    flip_test: bool = True,
+    box_format: str = "xyxy",
+    padding: float = 1.25,
+    flip_indices: Sequence[int] = (0, 1),
+    sigma: Sequence[float] | None = None,
+) -> list[dict[str, np.ndarray]]:
+    """Keypoints of every box of every frame.
+
+    Args:
+        model: an :class:`RTMPose` or a ``PoseModule`` (its EMA weights are used).
+        frames: F images (H, W, 3) uint8 RGB.
+        boxes: F arrays (N_f, 4) in ``box_format`` ("xyxy" or "xywh"), frame pixels.
+        batch_size: crops per forward pass; crops of different frames share a pass.
+
+    Returns F dicts: ``keypoints`` (N_f, K, 2) float64 frame pixels, ``scores`` (N_f, K) float32 SimCC
+    confidences (``min`` of the x and y maxima; <= 0 means invalid).
+    """
+    if len(frames) != len(boxes):
+        raise ValueError(f"estimate: {len(frames)} frames but {len(boxes)} box arrays")
+    if box_format not in ("xyxy", "xywh"):
+        raise ValueError(f"estimate: box_format must be 'xyxy' or 'xywh', got {box_format!r}")
+    net = getattr(model, "inference_net", model)
+    codec = SimCCCodec(net.input_size, sigma, net.simcc_split_ratio)
+    device = next(net.parameters()).device
+    was_training = net.training
+    net.eval()
+    crops, affines, counts = [], [], []
+    for frame, frame_boxes in zip(frames, boxes, strict=True):
+        b = np.asarray(frame_boxes, dtype=np.float64).reshape(-1, 4)
+        if box_format == "xyxy":
+            b = np.concatenate([b[:, :2], b[:, 2:] - b[:, :2]], axis=1)
+        c, a = crop_boxes(frame, b, net.input_size, padding)
+        crops.append(c)
+        affines.append(a)
+        counts.append(len(b))
+    all_crops = np.concatenate(crops) if crops else np.empty((0,))
+    all_affines = np.concatenate(affines) if affines else np.empty((0, 2, 3))
+    keypoints = np.empty((len(all_affines), net.num_keypoints, 2))
+    scores = np.empty((len(all_affines), net.num_keypoints), dtype=np.float32)
+    try:
+        for start in range(0, len(all_affines), batch_size):
+            chunk = torch.from_numpy(all_crops[start : start + batch_size]).to(device)
+            images = chunk.permute(0, 3, 1, 2).float()
+            logits = net(images)
+            if flip_test:
+                logits = flip_average(logits, net(images.flip(-1)), flip_indices)
+            kp, sc = codec.decode(*logits)
+            keypoints[start : start + len(chunk)] = kp.cpu().numpy()
+            scores[start : start + len(chunk)] = sc.float().cpu().numpy()
+    finally:
+        net.train(was_training)
+    if len(all_affines):
+        keypoints = apply_affine(all_affines, keypoints)
+    out, start = [], 0
+    for n in counts:
+        out.append({"keypoints": keypoints[start : start + n], "scores": scores[start : start + n]})
+        start += n
+    return out

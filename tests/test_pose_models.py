@@ -1,0 +1,236 @@
+"""RTMPose pieces: shapes per preset, the GAU on two tokens, SimCC round trip, flip test, loss, converter."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from synloc_exp.models.convert_mmpose import (
+    SYNLOC_FROM_COCO17,
+    convert_mmpose_state_dict,
+    load_mmpose_weights,
+    map_key,
+)
+from synloc_exp.models.cspnext import PRESETS
+from synloc_exp.models.rtmcc import RTMCCBlock, RTMCCHead, ScaleNorm
+from synloc_exp.models.rtmpose import RTMPose
+from synloc_exp.models.simcc import KLDiscretLoss, SimCCCodec, flip_average, simcc_sigma
+
+
+@pytest.mark.parametrize("size", sorted(PRESETS))
+def test_rtmpose_output_shapes_per_preset(size):
+    net = RTMPose.from_preset(size, input_size=(64, 96)).eval()
+    with torch.no_grad():
+        x, y = net(torch.rand(2, 3, 96, 64) * 255)
+    assert x.shape == (2, 2, 128) and y.shape == (2, 2, 192)
+
+
+def test_rtmpose_x_head_layout_at_288x384():
+    head = RTMCCHead(1280, num_keypoints=2, input_size=(288, 384), in_featuremap_size=(9, 12))
+    shapes = {k: tuple(v.shape) for k, v in head.state_dict().items()}
+    assert shapes["final_layer.weight"] == (2, 1280, 7, 7)
+    assert shapes["mlp.1.weight"] == (256, 108)
+    assert shapes["gau.uv.weight"] == (2 * 512 + 128, 256)
+    assert shapes["gau.o.weight"] == (256, 512)
+    assert shapes["cls_x.weight"] == (576, 256) and shapes["cls_y.weight"] == (768, 256)
+    x, y = head(torch.randn(1, 1280, 12, 9))
+    assert x.shape == (1, 2, 576) and y.shape == (1, 2, 768)
+
+
+def test_rtmpose_rejects_wrong_input_size():
+    with pytest.raises(ValueError, match="multiples of 32"):
+        RTMPose(input_size=(100, 128))
+    net = RTMPose(input_size=(64, 96))
+    with pytest.raises(ValueError, match="RGB crops"):
+        net(torch.zeros(1, 3, 64, 64))
+
+
+def test_scalenorm_is_scale_invariant():
+    norm = ScaleNorm(16)
+    x = torch.randn(3, 2, 16)
+    torch.testing.assert_close(norm(x), norm(5 * x))
+    torch.testing.assert_close(norm(x).norm(dim=-1), torch.full((3, 2), 4.0))  # sqrt(16)
+
+
+def test_gau_on_two_tokens_matches_hand_computation():
+    torch.manual_seed(0)
+    gau = RTMCCBlock(dim=8, s=4, expansion_factor=2)
+    x = torch.randn(3, 2, 8)
+    u, v, kernel = gau.attention(x)
+    assert kernel.shape == (3, 2, 2) and (kernel >= 0).all()
+    # Explicit formula with the two tokens written out.
+    base = torch.nn.functional.silu(gau.uv(gau.ln(x)))[..., 2 * gau.e :]
+    q = base * gau.gamma[0] + gau.beta[0]
+    k = base * gau.gamma[1] + gau.beta[1]
+    expected = torch.stack(
+        [torch.stack([torch.relu((q[:, i] * k[:, j]).sum(-1) / 2.0) ** 2 for j in range(2)], -1) for i in range(2)],
+        -2,
+    )
+    torch.testing.assert_close(kernel, expected)
+    out = gau(x)
+    torch.testing.assert_close(out, x * gau.res_scale.scale + gau.o(u * (kernel @ v)))
+
+
+def test_gau_mixes_the_two_tokens():
+    torch.manual_seed(0)
+    gau = RTMCCBlock(dim=8, s=4)
+    x = torch.randn(1, 2, 8)
+    y = x.clone()
+    y[0, 1] += 1.0
+    # Changing token 1 changes token 0's output: the 2x2 attention couples pelvis and ground point.
+    assert not torch.allclose(gau(x)[0, 0], gau(y)[0, 0])
+
+
+def test_sigma_per_input_size():
+    assert simcc_sigma((192, 256)) == (4.9, 5.66)
+    assert simcc_sigma((288, 384)) == (6.0, 6.93)
+    sx, sy = simcc_sigma((96, 128))
+    assert sx == pytest.approx(2.45) and sy == pytest.approx(2.83)
+
+
+def test_simcc_round_trip_within_a_bin():
+    codec = SimCCCodec((96, 128))
+    torch.manual_seed(1)
+    keypoints = torch.rand(50, 2, 2) * torch.tensor([95.0, 127.0])
+    tx, ty, w = codec.encode(keypoints, torch.ones(50, 2))
+    assert tx.shape == (50, 2, 192) and ty.shape == (50, 2, 256) and (w == 1).all()
+    assert tx.max() == pytest.approx(1.0)
+    decoded, scores = codec.decode(tx, ty)
+    assert (decoded - keypoints).abs().max() <= 0.5 / codec.split + 1e-6
+    assert (scores > 0).all()
+
+
+def test_simcc_weights_invisible_and_far_outside():
+    codec = SimCCCodec((96, 128))
+    keypoints = torch.tensor([[[10.0, 10.0], [10.0, 10.0]], [[-40.0, 10.0], [95.0, 400.0]]])
+    visible = torch.tensor([[1.0, 0.0], [1.0, 1.0]])
+    tx, ty, w = codec.encode(keypoints, visible)
+    assert w.tolist() == [[1.0, 0.0], [0.0, 0.0]]
+    assert tx[0, 1].abs().sum() == 0 and ty[1, 0].abs().sum() == 0
+
+
+def test_decode_score_is_min_of_axis_maxima():
+    codec = SimCCCodec((32, 32))
+    lx = torch.zeros(1, 1, 64)
+    ly = torch.zeros(1, 1, 64)
+    lx[0, 0, 10], ly[0, 0, 20] = 0.7, 0.4
+    kp, score = codec.decode(lx, ly)
+    assert kp.tolist() == [[[5.0, 10.0]]] and score.item() == pytest.approx(0.4)
+
+
+def test_kl_loss_is_zero_with_zero_gradient_at_target():
+    codec = SimCCCodec((64, 96))
+    tx, ty, w = codec.encode(torch.tensor([[[20.0, 30.0], [40.0, 80.0]]]), torch.ones(1, 2))
+    px, py = tx.clone().requires_grad_(True), ty.clone().requires_grad_(True)
+    loss = KLDiscretLoss()((px, py), (tx, ty), w)
+    loss.backward()
+    assert loss.item() == pytest.approx(0.0, abs=1e-6)
+    assert px.grad.abs().max() < 1e-7 and py.grad.abs().max() < 1e-7
+    shifted = KLDiscretLoss()((tx.roll(3, -1), ty), (tx, ty), w)
+    assert shifted.item() > 1e-3
+
+
+def test_kl_loss_ignores_zero_weight_keypoints():
+    loss = KLDiscretLoss()
+    pred = (torch.randn(2, 2, 16), torch.randn(2, 2, 16))
+    target = (torch.rand(2, 2, 16), torch.rand(2, 2, 16))
+    weight = torch.tensor([[1.0, 0.0], [1.0, 0.0]])
+    changed = (pred[0].clone(), pred[1].clone())
+    changed[0][:, 1] += 5.0
+    torch.testing.assert_close(loss(pred, target, weight), loss(changed, target, weight))
+
+
+def test_flip_test_is_mirror_symmetric():
+    torch.manual_seed(0)
+    net = RTMPose(input_size=(64, 96)).eval()
+    image = torch.rand(1, 3, 96, 64) * 255
+
+    def averaged(img):
+        with torch.no_grad():
+            return flip_average(net(img), net(img.flip(-1)), [0, 1])
+
+    ax, ay = averaged(image)
+    bx, by = averaged(image.flip(-1))
+    torch.testing.assert_close(bx, ax.flip(-1))
+    torch.testing.assert_close(by, ay)
+
+
+def test_flip_average_swaps_channels_by_flip_indices():
+    lx, ly = torch.arange(2 * 4.0).view(1, 2, 4), torch.zeros(1, 2, 3)
+    fx, fy = flip_average((torch.zeros(1, 2, 4), ly), (lx, ly), [1, 0])
+    torch.testing.assert_close(fx[0, 0], lx[0, 1].flip(-1) / 2)
+
+
+# ---- converter ------------------------------------------------------------------------------------------
+def _mmpose_like_state_dict(net: RTMPose, source_keypoints: int = 17) -> dict[str, torch.Tensor]:
+    """An mmpose-named RTMPose state dict: this model's names (identical to mmpose's), a 17-keypoint
+    final layer, plus the extra entries an mmengine checkpoint carries."""
+    state = {}
+    for key, value in net.state_dict().items():
+        if key.startswith("head.final_layer."):
+            value = torch.randn((source_keypoints,) + tuple(value.shape[1:]))
+        else:
+            value = torch.randn_like(value.float()).to(value.dtype)
+        state[key] = value
+    state["data_preprocessor.mean"] = torch.zeros(3)
+    return state
+
+
+# Keys that appear in mmpose's RTMPose checkpoints (names from mmpose 1.3, shapes for RTMPose-t).
+KNOWN_MMPOSE_KEYS = {
+    "backbone.stem.0.conv.weight": (12, 3, 3, 3),
+    "backbone.stage1.1.blocks.0.conv2.depthwise_conv.conv.weight": (24, 1, 5, 5),
+    "backbone.stage1.1.attention.fc.bias": (48,),
+    "backbone.stage4.1.conv2.conv.weight": (384, 768, 1, 1),
+    "head.final_layer.weight": (17, 384, 7, 7),
+    "head.mlp.0.g": (1,),
+    "head.mlp.1.weight": (256, 48),
+    "head.gau.uv.weight": (1152, 256),
+    "head.gau.gamma": (2, 128),
+    "head.gau.res_scale.scale": (256,),
+    "head.gau.ln.g": (1,),
+    "head.cls_x.weight": (384, 256),
+    "head.cls_y.weight": (512, 256),
+}
+
+
+def test_converter_covers_every_key_and_selects_head_rows():
+    net = RTMPose.from_preset("t", input_size=(192, 256))
+    source = _mmpose_like_state_dict(net)
+    for key, shape in KNOWN_MMPOSE_KEYS.items():
+        assert tuple(source[key].shape) == shape, key
+    converted, report = convert_mmpose_state_dict(source, net.state_dict())
+    assert report.missing == [] and report.coverage == 1.0
+    assert report.dropped == ["data_preprocessor.mean"]
+    assert set(converted) == set(net.state_dict())
+    w = source["head.final_layer.weight"]
+    torch.testing.assert_close(converted["head.final_layer.weight"][0], (w[11] + w[12]) / 2)
+    torch.testing.assert_close(converted["head.final_layer.weight"][1], (w[15] + w[16]) / 2)
+    torch.testing.assert_close(converted["backbone.stem.0.conv.weight"], source["backbone.stem.0.conv.weight"])
+    net.load_state_dict(converted)
+    assert SYNLOC_FROM_COCO17 == ((11, 12), (15, 16))
+
+
+def test_converter_resizes_to_another_input_size(tmp_path):
+    src_net = RTMPose.from_preset("t", input_size=(192, 256))
+    source = _mmpose_like_state_dict(src_net)
+    path = tmp_path / "rtmpose.pth"
+    torch.save({"meta": {"note": "mmengine"}, "state_dict": {f"module.{k}": v for k, v in source.items()}}, path)
+    net = RTMPose.from_preset("t", input_size=(96, 128))
+    report = load_mmpose_weights(net, path, src_input_size=(192, 256))
+    assert sorted(report.resized) == ["head.cls_x.weight", "head.cls_y.weight", "head.mlp.1.weight"]
+    assert report.missing == []
+    with torch.no_grad():
+        x, y = net(torch.rand(1, 3, 128, 96) * 255)
+    assert x.shape == (1, 2, 192) and torch.isfinite(x).all() and torch.isfinite(y).all()
+
+
+def test_converter_rejects_another_model_size():
+    source = _mmpose_like_state_dict(RTMPose.from_preset("s", input_size=(192, 256)))
+    with pytest.raises(ValueError, match="does not fit"):
+        convert_mmpose_state_dict(source, RTMPose.from_preset("t", input_size=(192, 256)).state_dict())
+
+
+def test_map_key():
+    assert map_key("module.backbone.stem.0.conv.weight") == "backbone.stem.0.conv.weight"
+    assert map_key("data_preprocessor.mean") is None
