@@ -1,0 +1,211 @@
+"""``DetectorModule``: the Lightning wrapper of the detector (training, box-AP validation, prediction)."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import math
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import lightning as L
+import torch
+from torch import nn
+
+from synloc_exp.detector.data import coco_ground_truth
+from synloc_exp.detector.inference import postprocess
+from synloc_exp.detector.loss import DetectionLoss
+from synloc_exp.detector.net import YOLODetector
+
+log = logging.getLogger(__name__)
+
+# The twelve COCO box statistics, in COCOeval.stats order.
+BOX_STAT_NAMES = ("AP", "AP50", "AP75", "APs", "APm", "APl", "AR1", "AR10", "AR100", "ARs", "ARm", "ARl")
+
+
+def warmup_cosine(
+    optimizer: torch.optim.Optimizer, total_steps: int, warmup_steps: int = 100, min_lr_ratio: float = 0.05
+) -> torch.optim.lr_scheduler.LambdaLR:
+    """Linear warm-up from 0 over ``warmup_steps``, then cosine down to ``min_lr_ratio`` at ``total_steps``."""
+    total_steps = max(int(total_steps), 1)
+    warmup_steps = min(int(warmup_steps), total_steps - 1)
+
+    def factor(step: int) -> float:
+        if step < warmup_steps:
+            return (step + 1) / (warmup_steps + 1)
+        progress = min((step - warmup_steps) / max(total_steps - warmup_steps, 1), 1.0)
+        return min_lr_ratio + (1 - min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+def coco_box_stats(gt: dict[str, Any], detections: list[dict[str, Any]]) -> dict[str, float]:
+    """The twelve COCO box statistics (``BOX_STAT_NAMES``) of ``detections`` (COCO result dicts) against
+    ``gt`` (a COCO dict; ``iscrowd=1`` annotations are ignore regions)."""
+    if not gt["annotations"] or not detections:
+        return dict.fromkeys(BOX_STAT_NAMES, 0.0)
+    from pycocotools.coco import COCO
+    from pycocotools.cocoeval import COCOeval
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        coco_gt = COCO()
+        coco_gt.dataset = gt
+        coco_gt.createIndex()
+        coco_dt = coco_gt.loadRes(detections)
+        evaluator = COCOeval(coco_gt, coco_dt, iouType="bbox")
+        evaluator.evaluate()
+        evaluator.accumulate()
+        evaluator.summarize()
+    return {name: float(v) for name, v in zip(BOX_STAT_NAMES, evaluator.stats, strict=True)}
+
+
+def _param_groups(net: nn.Module) -> list[dict[str, Any]]:
+    """Weight decay on conv/linear weights only, not on norms and biases (the RTMDet/YOLO practice)."""
+    decay, no_decay = [], []
+    for param in net.parameters():
+        if param.requires_grad:
+            (decay if param.ndim > 1 else no_decay).append(param)
+    return [{"params": decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+class DetectorModule(L.LightningModule):
+    """Train and evaluate a ``YOLODetector``.
+
+    Args:
+        net: the network.
+        optimizer: a factory ``optimizer(param_groups) -> Optimizer`` (a Hydra ``_partial_``).
+        scheduler: optional factory ``scheduler(optimizer, total_steps=N) -> LRScheduler`` stepped per batch.
+        loss: the criterion (default ``DetectionLoss()``).
+        score_threshold, nms_iou_threshold, max_detections: decoding for validation, test and predict.
+
+    Batches are ``synloc_exp.detector.data.collate`` dicts. Validation and test log the loss and the twelve
+    COCO box statistics (``val/AP50`` ...) in each sample's own pixel frame (the crop for ``sahi_crops``, the
+    frame for ``full``). ``predict_step`` returns per sample ``{"image_id", "boxes" (N, 4) xyxy in the
+    sample's pixels, "scores" (N,)}``.
+    """
+
+    def __init__(
+        self,
+        net: YOLODetector,
+        optimizer: Callable[[Iterable], torch.optim.Optimizer],
+        scheduler: Callable[..., torch.optim.lr_scheduler.LRScheduler] | None = None,
+        loss: DetectionLoss | None = None,
+        score_threshold: float = 0.001,
+        nms_iou_threshold: float = 0.65,
+        max_detections: int = 300,
+    ) -> None:
+        super().__init__()
+        self.net = net
+        self.optimizer_factory = optimizer
+        self.scheduler_factory = scheduler
+        self.loss = loss or DetectionLoss()
+        self.score_threshold = float(score_threshold)
+        self.nms_iou_threshold = float(nms_iou_threshold)
+        self.max_detections = int(max_detections)
+        self._eval_images: list[dict[str, Any]] = []
+        self._eval_detections: list[dict[str, Any]] = []
+        log.info("YOLODetector: %.2fM parameters", net.num_parameters() / 1e6)
+
+    def forward(self, images: torch.Tensor):
+        return self.net(images)
+
+    def _losses(self, batch: dict[str, Any], output) -> dict[str, torch.Tensor]:
+        return self.loss(
+            output,
+            batch["gt_boxes"],
+            batch["gt_labels"],
+            batch["gt_mask"],
+            batch.get("ignore_boxes"),
+            batch.get("ignore_mask"),
+        )
+
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
+        losses = self._losses(batch, self.net(batch["images"]))
+        size = batch["images"].shape[0]
+        self.log("train/loss", losses["loss"], on_step=True, on_epoch=True, prog_bar=True, batch_size=size)
+        self.log("train/loss_cls", losses["loss_cls"], on_step=True, on_epoch=True, batch_size=size)
+        self.log("train/loss_box", losses["loss_box"], on_step=True, on_epoch=True, batch_size=size)
+        self.log("train/num_fg", losses["num_fg"].float() / size, on_step=False, on_epoch=True, batch_size=size)
+        return losses["loss"]
+
+    def _detect(self, output, meta: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        dets = postprocess(
+            output.cls_logits, output.boxes, self.score_threshold, self.nms_iou_threshold, self.max_detections
+        )
+        results = []
+        for (boxes, scores, _), m in zip(dets, meta, strict=True):
+            sx, sy = m["scale"]
+            boxes = boxes / boxes.new_tensor([sx, sy, sx, sy])
+            boxes[:, 0::2] = boxes[:, 0::2].clamp(0, m["width"])
+            boxes[:, 1::2] = boxes[:, 1::2].clamp(0, m["height"])
+            results.append({"image_id": m["image_id"], "boxes": boxes.cpu().numpy(), "scores": scores.cpu().numpy()})
+        return results
+
+    def _eval_step(self, batch: dict[str, Any], prefix: str) -> None:
+        output = self.net(batch["images"])
+        losses = self._losses(batch, output)
+        self.log(f"{prefix}/loss", losses["loss"], on_epoch=True, batch_size=batch["images"].shape[0])
+        for m, det in zip(batch["meta"], self._detect(output, batch["meta"]), strict=True):
+            self._eval_images.append(m)
+            self._eval_detections.append(det)
+
+    def _eval_epoch_end(self, prefix: str) -> dict[str, float]:
+        images, detections = self._gather(self._eval_images), self._gather(self._eval_detections)
+        self._eval_images, self._eval_detections = [], []
+        if self.trainer.sanity_checking:
+            return {}
+        # A distributed sampler pads with repeats: keep the first copy of each image.
+        seen: dict[int, int] = {}
+        for i, m in enumerate(images):
+            seen.setdefault(int(m["image_id"]), i)
+        images = [images[i] for i in seen.values()]
+        detections = [detections[i] for i in seen.values()]
+        gt = coco_ground_truth(images, [m["gt_boxes"] for m in images], [m["gt_ignore"] for m in images])
+        results = [
+            {
+                "image_id": int(det["image_id"]),
+                "category_id": 1,
+                "bbox": [float(x1), float(y1), float(x2 - x1), float(y2 - y1)],
+                "score": float(s),
+            }
+            for det in detections
+            for (x1, y1, x2, y2), s in zip(det["boxes"], det["scores"], strict=True)
+        ]
+        stats = coco_box_stats(gt, results)
+        # Every rank evaluated the gathered set, so the values agree and need no reduction.
+        self.log_dict({f"{prefix}/{k}": v for k, v in stats.items()})
+        return stats
+
+    def _gather(self, items: list) -> list:
+        if not (torch.distributed.is_available() and torch.distributed.is_initialized()):
+            return items
+        gathered: list[list] = [[] for _ in range(torch.distributed.get_world_size())]
+        torch.distributed.all_gather_object(gathered, items)
+        return [x for part in gathered for x in part]
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        self._eval_step(batch, "val")
+
+    def on_validation_epoch_end(self) -> None:
+        self._eval_epoch_end("val")
+
+    def test_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        self._eval_step(batch, "test")
+
+    def on_test_epoch_end(self) -> None:
+        self._eval_epoch_end("test")
+
+    def predict_step(self, batch: dict[str, Any], batch_idx: int) -> list[dict[str, Any]]:
+        return self._detect(self.net(batch["images"]), batch["meta"])
+
+    def configure_optimizers(self):
+        optimizer = self.optimizer_factory(_param_groups(self.net))
+        if self.scheduler_factory is None:
+            return optimizer
+        scheduler = self.scheduler_factory(optimizer, total_steps=int(self.trainer.estimated_stepping_batches))
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # Lets ``load_detector`` rebuild the network without Hydra or this module.
+        checkpoint["detector_net"] = dict(self.net.config)

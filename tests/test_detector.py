@@ -1,0 +1,382 @@
+"""Detector: network shapes per preset, the assigner and losses on hand-made cases, the visible-fraction
+rule, the crop cache, augmentations, decoding and batched inference."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from synloc_exp.detector.assigner import TaskAlignedAssigner
+from synloc_exp.detector.data import (
+    DetectorDataModule,
+    WindowDataset,
+    build_window_cache,
+    clip_to_window,
+    collate,
+    frame_windows,
+)
+from synloc_exp.detector.inference import detect, fit_scale, letterbox, postprocess
+from synloc_exp.detector.loss import DetectionLoss, box_iou_loss, quality_focal_loss, varifocal_loss
+from synloc_exp.detector.net import PRESETS, DetectorOutput, YOLODetector
+
+GRASS = (40, 140, 50)
+PERSON = (230, 30, 30)
+
+
+def make_fake_dataset(
+    root: Path, frames: dict[str, int], width: int = 480, height: int = 270, people: int = 10, seed: int = 0
+) -> Path:
+    """A tiny SynLoc-layout dataset: red rectangles ("people") on green frames, boxes exact."""
+    from synloc_exp.data import write_annotations
+
+    rng = np.random.default_rng(seed)
+    camera = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 10.0]]
+    poly = [0.0, 1.0] + [0.0] * 7
+    for split, count in frames.items():
+        (root / split).mkdir(parents=True, exist_ok=True)
+        images, annotations = [], []
+        for i in range(count):
+            image = np.empty((height, width, 3), np.uint8)
+            image[:] = GRASS
+            image_id = len(images) + 1
+            for _ in range(people):
+                h = float(rng.uniform(0.1, 0.3) * height)
+                w = h * float(rng.uniform(0.35, 0.5))
+                x, y = float(rng.uniform(0, width - w)), float(rng.uniform(0, height - h))
+                cv2.rectangle(image, (round(x), round(y)), (round(x + w) - 1, round(y + h) - 1), PERSON, -1)
+                annotations.append(
+                    {
+                        "id": len(annotations) + 1,
+                        "image_id": image_id,
+                        "category_id": 1,
+                        "bbox": [round(x), round(y), round(x + w) - round(x), round(y + h) - round(y)],
+                        "keypoints": [x + w / 2, y + h / 2, 2, x + w / 2, y + h, 2],
+                        "position_on_pitch": [0.0, 0.0],
+                    }
+                )
+            name = f"{i:06d}.jpg"
+            cv2.imwrite(str(root / split / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+            images.append(
+                {
+                    "id": image_id,
+                    "file_name": name,
+                    "width": width,
+                    "height": height,
+                    "camera_matrix": camera,
+                    "dist_poly": poly,
+                    "undist_poly": poly,
+                }
+            )
+        write_annotations(root / "annotations" / f"{split}.json", {"images": images, "annotations": annotations})
+    return root
+
+
+@pytest.fixture(scope="module")
+def fake_root(tmp_path_factory) -> Path:
+    return make_fake_dataset(tmp_path_factory.mktemp("fake"), {"train": 3, "val": 2, "test": 2})
+
+
+# --- network -------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("size", sorted(PRESETS))
+def test_preset_shapes(size):
+    torch.manual_seed(0)
+    net = YOLODetector.from_preset(size)
+    out = net(torch.zeros(2, 3, 64, 96, dtype=torch.uint8))
+    anchors = sum(math.ceil(64 / s) * math.ceil(96 / s) for s in (8, 16, 32))
+    assert out.cls_logits.shape == (2, anchors, 1)
+    assert out.boxes.shape == (2, anchors, 4)
+    assert out.points.shape == (anchors, 2) and out.strides.shape == (anchors,)
+    assert torch.isfinite(out.boxes).all()
+    # Boxes contain their anchor point (positive edge distances).
+    assert (out.boxes[..., :2] <= out.points).all() and (out.boxes[..., 2:] >= out.points).all()
+
+
+def test_preset_parameter_classes():
+    counts = {size: YOLODetector.from_preset(size).num_parameters() / 1e6 for size in ("n", "l")}
+    assert 1.5 < counts["n"] < 3.5
+    assert 22 < counts["l"] < 28  # the paper's YOLO26-L class (~25M)
+
+
+def test_bad_input_size_is_rejected():
+    with pytest.raises(ValueError, match="multiples of 32"):
+        YOLODetector.from_preset("n")(torch.zeros(1, 3, 50, 64))
+
+
+def test_backbone_weights_roundtrip(tmp_path):
+    source = YOLODetector.from_preset("n")
+    path = tmp_path / "backbone.pth"
+    torch.save({"state_dict": {f"backbone.{k}": v for k, v in source.backbone.state_dict().items()}}, path)
+    loaded = YOLODetector.from_preset("n", backbone_weights=path)
+    for (name, a), b in zip(source.backbone.state_dict().items(), loaded.backbone.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+    with pytest.raises(FileNotFoundError, match="never downloaded"):
+        YOLODetector.from_preset("n", backbone_weights=tmp_path / "missing.pth")
+
+
+# --- assigner and losses ---------------------------------------------------------------------------------
+
+
+def grid_points(size: int = 64, stride: int = 8) -> tuple[torch.Tensor, torch.Tensor]:
+    c = torch.arange(size // stride, dtype=torch.float32) * stride + stride / 2
+    ys, xs = torch.meshgrid(c, c, indexing="ij")
+    points = torch.stack([xs, ys], -1).reshape(-1, 2)
+    return points, torch.full((len(points),), float(stride))
+
+
+def test_assigner_hand_made():
+    points, strides = grid_points()
+    num = len(points)
+    gt = torch.tensor([[[8.0, 8.0, 32.0, 40.0], [40.0, 40.0, 56.0, 56.0], [0.0, 0.0, 0.0, 0.0]]])
+    mask = torch.tensor([[True, True, False]])
+    labels = torch.zeros(1, 3, dtype=torch.long)
+    # Every anchor predicts the first box exactly, with score 0.5; the second box gets only IoU-zero preds.
+    pred = gt[:, :1].expand(1, num, 4).clone()
+    scores = torch.full((1, num, 1), 0.5)
+    result = TaskAlignedAssigner(topk=4, center_radius=0.0)(scores, pred, points, strides, gt, labels, mask)
+    fg, idx = result.fg_mask[0], result.gt_index[0]
+    inside_first = (points[:, 0] > 8) & (points[:, 0] < 32) & (points[:, 1] > 8) & (points[:, 1] < 40)
+    assert int((fg & (idx == 0)).sum()) == 4 and bool(inside_first[fg & (idx == 0)].all())
+    # The second box still gets positives inside it (the in-box tie-break), the padded one none.
+    inside_second = (points[:, 0] > 40) & (points[:, 0] < 56) & (points[:, 1] > 40) & (points[:, 1] < 56)
+    assert bool(inside_second[fg & (idx == 1)].all()) and int((fg & (idx == 1)).sum()) >= 1
+    assert not bool((fg & (idx == 2)).any())
+    # Perfect predictions get quality IoU = 1; zero-IoU ones quality 0.
+    assert torch.allclose(result.target_scores[0, fg & (idx == 0), 0], torch.ones(4))
+    assert torch.all(result.target_scores[0, fg & (idx == 1), 0] == 0)
+    assert torch.equal(result.target_boxes[0, fg & (idx == 0)], gt[0, :1].expand(4, 4))
+    assert torch.all(result.target_scores[0, ~fg] == 0)
+
+
+def test_assigner_resolves_shared_anchors_and_tiny_boxes():
+    points, strides = grid_points()
+    labels = torch.zeros(1, 2, dtype=torch.long)
+    mask = torch.ones(1, 2, dtype=torch.bool)
+    scores = torch.full((1, len(points), 1), 0.3)
+    # Nested boxes, every anchor predicting the inner one: with top-k over all anchors, anchors that are
+    # candidates of both go to the inner box (IoU 1 > 0.25), the others to the outer box.
+    gt = torch.tensor([[[0.0, 0.0, 64.0, 64.0], [16.0, 16.0, 48.0, 48.0]]])
+    pred = gt[:, 1:2].expand(1, len(points), 4).clone()
+    result = TaskAlignedAssigner(topk=len(points))(scores, pred, points, strides, gt, labels, mask)
+    inner = ((points > 16) & (points < 48)).all(1)
+    assert bool(result.fg_mask.all())
+    assert bool((result.gt_index[0, inner] == 1).all()) and bool((result.gt_index[0, ~inner] == 0).all())
+    # A 2x2 px box between anchor centres gets positives through the centre radius, nearest first.
+    tiny = torch.tensor([[[9.0, 9.0, 11.0, 11.0]]])
+    pred = torch.cat([points - 2, points + 2], -1)[None]
+    result = TaskAlignedAssigner(topk=3)(scores, pred, points, strides, tiny, labels[:, :1], mask[:, :1])
+    assert int(result.fg_mask.sum()) == 3
+    chosen = points[result.fg_mask[0]]
+    assert bool(((chosen - 10).abs() < 20).all())
+
+
+def test_assigner_without_boxes():
+    points, strides = grid_points()
+    result = TaskAlignedAssigner()(
+        torch.rand(2, len(points), 1),
+        torch.rand(2, len(points), 4),
+        points,
+        strides,
+        torch.zeros(2, 0, 4),
+        torch.zeros(2, 0, dtype=torch.long),
+        torch.zeros(2, 0, dtype=torch.bool),
+    )
+    assert not bool(result.fg_mask.any()) and float(result.target_scores.sum()) == 0
+
+
+@pytest.mark.parametrize("kind", ["giou", "ciou", "diou"])
+def test_box_loss_perfect_and_shifted(kind):
+    target = torch.tensor([[10.0, 20.0, 50.0, 100.0]])
+    assert float(box_iou_loss(target.clone(), target, kind)) < 1e-6
+    shifted = box_iou_loss(target + torch.tensor([5.0, 0.0, 5.0, 0.0]), target, kind)
+    far = box_iou_loss(target + torch.tensor([30.0, 0.0, 30.0, 0.0]), target, kind)
+    assert 0 < float(shifted) < float(far)
+
+
+def test_classification_losses():
+    q = torch.tensor([0.0, 0.3, 0.9])
+    logits_exact = torch.logit(q.clamp(1e-4, 1 - 1e-4))
+    assert float(quality_focal_loss(logits_exact, q).sum()) < 1e-6
+    assert float(quality_focal_loss(torch.zeros(3), q).sum()) > 0.01
+    vfl = varifocal_loss(torch.tensor([0.0, 0.0]), torch.tensor([0.0, 0.8]))
+    assert 0 < float(vfl[0]) < float(vfl[1])  # negatives are down-weighted by alpha * p^gamma
+
+
+def perfect_output(gt: torch.Tensor, points: torch.Tensor, strides: torch.Tensor) -> DetectorOutput:
+    """Dense output where every anchor inside the box predicts it exactly and confidently."""
+    num = len(points)
+    inside = (points[:, 0] > gt[0]) & (points[:, 0] < gt[2]) & (points[:, 1] > gt[1]) & (points[:, 1] < gt[3])
+    boxes = torch.cat([points - 4, points + 4], -1)
+    boxes[inside] = gt
+    logits = torch.full((1, num, 1), -9.0)
+    logits[0, inside] = 9.0
+    return DetectorOutput(logits, boxes[None], points, strides)
+
+
+def test_detection_loss_perfect_box_is_near_zero():
+    points, strides = grid_points()
+    gt = torch.tensor([12.0, 12.0, 36.0, 44.0])
+    args = (gt[None, None], torch.zeros(1, 1, dtype=torch.long), torch.ones(1, 1, dtype=torch.bool))
+    perfect = DetectionLoss()(perfect_output(gt, points, strides), *args)
+    assert float(perfect["loss_box"]) < 1e-5 and int(perfect["num_fg"]) > 0
+    worse = perfect_output(gt, points, strides)
+    worse.boxes[..., 0] -= 6
+    assert float(DetectionLoss()(worse, *args)["loss_box"]) > 0.05
+
+
+def test_ignore_regions_remove_background_loss():
+    points, strides = grid_points()
+    boxes = torch.cat([points - 4, points + 4], -1)[None]
+    out = DetectorOutput(torch.full((1, len(points), 1), 2.0), boxes, points, strides)
+    none = (torch.zeros(1, 0, 4), torch.zeros(1, 0, dtype=torch.long), torch.zeros(1, 0, dtype=torch.bool))
+    plain = DetectionLoss()(out, *none)["loss_cls"]
+    whole = torch.tensor([[[0.0, 0.0, 64.0, 64.0]]])
+    ignored = DetectionLoss()(out, *none, whole, torch.ones(1, 1, dtype=torch.bool))["loss_cls"]
+    assert float(plain) > 1 and float(ignored) == 0
+
+
+# --- the visible-fraction rule, the cache and the datasets ---------------------------------------------
+
+
+def test_clip_to_window_rule():
+    boxes = np.array(
+        [
+            [10, 10, 30, 50],  # inside
+            [90, 10, 130, 50],  # 25 % inside (10 of 40 px wide): kept at 0.25
+            [95, 10, 135, 50],  # 12.5 % inside: ignored
+            [200, 10, 220, 50],  # outside: dropped
+            [50, 99, 70, 140],  # 1 px tall inside: ignored by min_size
+        ],
+        dtype=np.float64,
+    )
+    kept, index, ignored = clip_to_window(boxes, (0, 0, 100, 100), 0.25, 2.0)
+    assert index.tolist() == [0, 1]
+    np.testing.assert_allclose(kept[1], [90, 10, 100, 50])
+    np.testing.assert_allclose(ignored, [[95, 10, 100, 50], [50, 99, 70, 100]])
+    # Coordinates are relative to the window origin.
+    kept, _, _ = clip_to_window(boxes[:1], (5, 5, 100, 100))
+    np.testing.assert_allclose(kept, [[5, 5, 25, 45]])
+
+
+def test_frame_windows_domains():
+    np.testing.assert_array_equal(frame_windows(960, 540, "full", 320, 0.2), [[0, 0, 960, 540]])
+    grid = frame_windows(960, 540, "sahi_crops", 320, 0.2)
+    assert len(grid) == 8 and grid[:, 2].max() == 960 and grid[:, 3].max() == 540
+    with pytest.raises(ValueError, match="train_domain"):
+        frame_windows(960, 540, "tiles", 320, 0.2)
+
+
+def test_crop_cache_is_built_once_and_keyed(fake_root, tmp_path, monkeypatch):
+    folder = build_window_cache(fake_root, "train", tmp_path, "sahi_crops", 160, 160, 0.2)
+    ds = WindowDataset(folder, 160)
+    assert len(ds) == 3 * len(frame_windows(480, 270, "sahi_crops", 160, 0.2))
+    stamp = (folder / "index.json").stat().st_mtime_ns
+
+    import synloc_exp.data as data
+
+    def no_decoding(*args, **kwargs):
+        raise AssertionError("a cached split must not be read again")
+
+    monkeypatch.setattr(data, "SynLocDataset", no_decoding)
+    assert build_window_cache(fake_root, "train", tmp_path, "sahi_crops", 160, 160, 0.2) == folder
+    assert (folder / "index.json").stat().st_mtime_ns == stamp
+    monkeypatch.undo()
+    other = build_window_cache(fake_root, "train", tmp_path, "sahi_crops", 160, 160, 0.3)
+    assert other != folder
+    full = build_window_cache(fake_root, "train", tmp_path, "full", 160, 160, 0.2)
+    assert len(WindowDataset(full, 160)) == 3
+
+
+def redness(image: np.ndarray, box: np.ndarray) -> float:
+    x1, y1, x2, y2 = (int(round(v)) for v in box)
+    patch = image[y1 + 1 : y2 - 1, x1 + 1 : x2 - 1].astype(np.float64)
+    return float((patch[..., 0] - patch[..., 1]).mean()) if patch.size else 255.0
+
+
+@pytest.mark.parametrize("mosaic", [0.0, 1.0])
+def test_augmented_boxes_follow_the_pixels(fake_root, tmp_path, mosaic):
+    folder = build_window_cache(fake_root, "train", tmp_path, "sahi_crops", 160, 160, 0.2)
+    ds = WindowDataset(folder, 160, train=True, hsv_gains=(0, 0, 0), mosaic_prob=mosaic, scale_range=(0.7, 1.3))
+    torch.manual_seed(0)
+    checked = 0
+    for i in range(len(ds)):
+        sample = ds[i]
+        image = sample["image"].permute(1, 2, 0).numpy()
+        assert image.shape == (160, 160, 3)
+        boxes = sample["boxes"].numpy()
+        assert ((boxes >= 0) & (boxes <= 160)).all()
+        for box in boxes:
+            if min(box[2] - box[0], box[3] - box[1]) > 4:
+                assert redness(image, box) > 100, (i, box)
+                checked += 1
+    assert checked > 10
+
+
+def test_eval_samples_and_collate(fake_root, tmp_path):
+    folder = build_window_cache(fake_root, "val", tmp_path, "full", 160, 160, 0.2)
+    ds = WindowDataset(folder, 160)
+    sample = ds[0]
+    sx, sy = sample["meta"]["scale"]
+    assert sx == pytest.approx(160 / 480) and sy == pytest.approx(sx, rel=0.02)
+    np.testing.assert_allclose(sample["boxes"].numpy(), sample["meta"]["gt_boxes"] * [sx, sy, sx, sy], atol=1e-3)
+    batch = collate([ds[0], ds[1]])
+    assert batch["images"].shape == (2, 3, 160, 160) and batch["images"].dtype == torch.uint8
+    assert batch["gt_boxes"].shape[:2] == batch["gt_mask"].shape == batch["gt_labels"].shape
+    assert int(batch["gt_mask"].sum()) == len(ds[0]["boxes"]) + len(ds[1]["boxes"])
+    gt = ds.coco_gt()
+    assert len(gt["images"]) == 2 and {a["iscrowd"] for a in gt["annotations"]} <= {0, 1}
+
+
+def test_datamodule_rejects_bad_settings(fake_root, tmp_path):
+    with pytest.raises(ValueError, match="train_domain"):
+        DetectorDataModule(fake_root, tmp_path, train_domain="tiles")
+    with pytest.raises(ValueError, match="multiple of 32"):
+        DetectorDataModule(fake_root, tmp_path, input_size=100)
+
+
+# --- decoding and inference ----------------------------------------------------------------------------
+
+
+def test_letterbox_and_fit_scale():
+    image = np.zeros((270, 480, 3), np.uint8)
+    canvas, (sx, sy) = letterbox(image, 160)
+    assert canvas.shape == (160, 160, 3) and (canvas[100:] == 114).all()
+    assert fit_scale(480, 270, 160)[2:] == (160, 90) and sx == pytest.approx(1 / 3)
+
+
+def test_postprocess_nms_and_threshold():
+    boxes = torch.tensor([[[0.0, 0, 10, 10], [1, 1, 11, 11], [50, 50, 60, 60], [80, 80, 90, 90]]])
+    logits = torch.logit(torch.tensor([[[0.9], [0.8], [0.7], [0.0001]]]))
+    ((kept, scores, labels),) = postprocess(logits, boxes, score_threshold=0.01, iou_threshold=0.5)
+    assert kept.tolist() == [[0, 0, 10, 10], [50, 50, 60, 60]]
+    assert scores.tolist() == pytest.approx([0.9, 0.7])
+
+
+class FixedBoxNet(YOLODetector):
+    """Predicts one confident box [8, 8, 40, 72] in network-input pixels, whatever the image."""
+
+    def forward(self, images):
+        n = images.shape[0]
+        points, strides = self.anchor_points(images.shape[2], images.shape[3], images.device)
+        boxes = torch.zeros(n, len(points), 4)
+        boxes[:, 0] = torch.tensor([8.0, 8.0, 40.0, 72.0])
+        logits = torch.full((n, len(points), 1), -10.0)
+        logits[:, 0] = 5.0
+        return DetectorOutput(logits, boxes, points, strides)
+
+
+def test_detect_maps_boxes_to_each_input():
+    net = FixedBoxNet(0.167, 0.125)
+    images = [np.zeros((320, 320, 3), np.uint8), np.zeros((270, 480, 3), np.uint8), np.zeros((64, 64, 3), np.uint8)]
+    results = detect(net, images, input_size=160, score_threshold=0.5, batch_size=2)
+    assert len(results) == 3
+    np.testing.assert_allclose(results[0][0], [[16, 16, 80, 144]], atol=1e-4)
+    np.testing.assert_allclose(results[1][0], [[24, 24, 120, 216]], atol=1e-4)
+    np.testing.assert_allclose(results[2][0], [[3.2, 3.2, 16, 28.8]], atol=1e-4)
+    assert all(r[1].shape == (1,) and r[1][0] > 0.99 for r in results)
