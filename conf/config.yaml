@@ -20,3 +20,9 @@ grid:
   overlap: 0.2
 split: val
 tags: {}
+
+hydra:
+  # The project root joins the search path (absolute, from the package location), so `+sweeps=NAME` finds
+  # sweeps/NAME.yaml from any working directory.
+  searchpath:
+    - file://${synloc_root:}

@@ -7,3 +7,4 @@ split: ${split}
 detector_checkpoint: null
 pose_checkpoint: null
 predictions: ${paths.output_dir}/predictions_${.split}.json
+overwrite: false

@@ -144,10 +144,6 @@ class Localizer:
             raise ValueError(f"pipeline.position must be one of {POSITIONS}, got {position!r}")
         if score_mode not in SCORE_MODES:
             raise ValueError(f"pipeline.score_mode must be one of {SCORE_MODES}, got {score_mode!r}")
-        if tiling.strategy != "gt" and detector is None:
-            raise ValueError(f"tiling.strategy={tiling.strategy!r} needs a detector")
-        if position == "keypoint" and pose is None:
-            raise ValueError("pipeline.position='keypoint' needs a pose model")
         self.tiling = tiling
         self.detector = detector.eval().to(device) if detector is not None else None
         self.pose = pose.eval().to(device) if pose is not None else None
@@ -203,6 +199,8 @@ class Localizer:
         t = self.tiling
         if t.strategy == "gt":
             return [gt_boxes(frame) for frame in frames]
+        if self.detector is None:
+            raise ValueError(f"tiling.strategy={t.strategy!r} needs a detector")
         images = [frame["image"] for frame in frames]
         if t.strategy == "full":
             found = self._detect(images, t.score_threshold)
@@ -255,9 +253,11 @@ class Localizer:
             return out
         from synloc_exp.pose.inference import estimate
 
-        return estimate(
-            self.pose, [f["image"] for f in frames], boxes, batch_size=self.pose_batch_size, device=self.device
-        )
+        if self.pose is None:
+            raise ValueError("pipeline.position='keypoint' needs a pose model")
+
+        found = estimate(self.pose, [f["image"] for f in frames], boxes, batch_size=self.pose_batch_size)
+        return [(f["keypoints"], f["scores"]) for f in found]
 
     def frame_results(
         self, frame: dict, boxes: np.ndarray, scores: np.ndarray, keypoints: np.ndarray, confidences: np.ndarray
@@ -284,34 +284,59 @@ class Localizer:
             )
         return results
 
-    def run(self, dataset, indices: Sequence[int] | None = None) -> list[dict]:
-        """Localize every (or the given) frame of ``dataset``; returns the results list."""
-        loader = DataLoader(
+    def _loader(self, dataset, indices: Sequence[int] | None) -> DataLoader:
+        return DataLoader(
             _Frames(dataset, indices),
             batch_size=self.frames_per_batch,
             num_workers=self.num_workers,
             collate_fn=_collate,
             persistent_workers=False,
         )
+
+    def _timed(self, phase: str, start: float) -> float:
+        now = time.perf_counter()
+        self.stats.seconds[phase] += now - start
+        return now
+
+    def run_detection(self, dataset, indices: Sequence[int] | None = None) -> list[dict]:
+        """Boxes of every (or the given) frame: ``[{image_id, boxes (N, 4) xyxy, scores (N,)}]``."""
+        out: list[dict] = []
+        clock = time.perf_counter()
+        with torch.inference_mode():
+            for frames in tqdm(
+                self._loader(dataset, indices), desc=f"detect ({self.tiling.strategy})", disable=not self.progress
+            ):
+                clock = self._timed("decode", clock)
+                for frame, (boxes, scores) in zip(frames, self.detect_frames(frames), strict=True):
+                    out.append({"image_id": int(frame["image_id"]), "boxes": boxes.tolist(), "scores": scores.tolist()})
+                    self.stats.detections += len(boxes)
+                self.stats.frames += len(frames)
+                clock = self._timed("detect", clock)
+        return out
+
+    def run_localization(self, dataset, detections: Sequence[dict], indices: Sequence[int] | None = None) -> list[dict]:
+        """Keypoints, ray casting and results for the boxes of :meth:`run_detection`."""
+        by_image = {d["image_id"]: d for d in detections}
         results: list[dict] = []
         clock = time.perf_counter()
         with torch.inference_mode():
-            for frames in tqdm(loader, desc=f"localize ({self.tiling.strategy})", disable=not self.progress):
-                now = time.perf_counter()
-                self.stats.seconds["decode"] += now - clock
-                detections = self.detect_frames(frames)
-                clock, now = now, time.perf_counter()
-                self.stats.seconds["detect"] += now - clock
-                keypoints = self.keypoints(frames, [b for b, _ in detections])
-                clock, now = now, time.perf_counter()
-                self.stats.seconds["pose"] += now - clock
-                for frame, (boxes, scores), (kps, conf) in zip(frames, detections, keypoints, strict=True):
-                    results.extend(self.frame_results(frame, boxes, scores, np.asarray(kps), np.asarray(conf)))
-                    self.stats.detections += len(boxes)
-                self.stats.frames += len(frames)
-                clock = time.perf_counter()
-                self.stats.seconds["raycast"] += clock - now
+            for frames in tqdm(
+                self._loader(dataset, indices), desc=f"localize ({self.position})", disable=not self.progress
+            ):
+                clock = self._timed("decode", clock)
+                found = [by_image.get(int(f["image_id"]), {"boxes": [], "scores": []}) for f in frames]
+                boxes = [np.asarray(d["boxes"], dtype=np.float64).reshape(-1, 4) for d in found]
+                scores = [np.asarray(d["scores"], dtype=np.float64) for d in found]
+                keypoints = self.keypoints(frames, boxes)
+                clock = self._timed("pose", clock)
+                for frame, b, s, (kps, conf) in zip(frames, boxes, scores, keypoints, strict=True):
+                    results.extend(self.frame_results(frame, b, s, np.asarray(kps), np.asarray(conf)))
+                clock = self._timed("raycast", clock)
         return results
+
+    def run(self, dataset, indices: Sequence[int] | None = None) -> list[dict]:
+        """Localize every (or the given) frame of ``dataset``; returns the results list."""
+        return self.run_localization(dataset, self.run_detection(dataset, indices), indices)
 
     def settings(self) -> dict:
         return {**asdict(self.tiling), "position": self.position, "score_mode": self.score_mode}

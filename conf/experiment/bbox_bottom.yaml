@@ -1,0 +1,13 @@
+# @package _global_
+# bbox_bottom: A1's detections, position from the box bottom centre (no pose model): the surrogate baseline.
+defaults:
+  - override /task: experiment
+  - override /tiling: baat
+task:
+  experiment: bbox_bottom
+detector:
+  train_domain: sahi_crops
+pipeline:
+  position: bbox_bottom
+tags:
+  experiment: bbox_bottom

@@ -1,0 +1,13 @@
+# @package task
+# One experiment end to end (selected by +experiment=NAME, which also picks this task).
+name: experiment
+fn: synloc_exp.experiment.run
+experiment: null
+# Localized and evaluated; the score threshold is chosen on `threshold_split` (best F1 at tau 1) and
+# applied unchanged to the others, as on the evaluation server.
+splits: [val, test, challenge]
+threshold_split: val
+consistency_splits: [test]
+# Submission zips (results.json + metadata.json) for these splits.
+submit_splits: [test, challenge]
+qualitative_frames: 2

@@ -1,0 +1,119 @@
+"""What an experiment leaves behind: MLflow artifacts, the submission zips and the sweep's result file."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+from omegaconf import DictConfig
+
+from synloc_exp.data.format import annotation_path
+from synloc_exp.data.sources import open_split
+from synloc_exp.io import read_json, write_json
+
+log = logging.getLogger(__name__)
+
+
+def pr_curve(gt_path: Path, results: list[dict], tau: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(recall, precision, score) along the score order, from the metric's own matching at LocSim 0.5."""
+    from synloc_exp.evaluation import match_locsim
+
+    matched_results, _ = match_locsim(gt_path, results, tau=tau, locsim_threshold=0.5)
+    num_gt = len(read_json(gt_path)["annotations"])
+    scores = np.array([r["score"] for r in results], dtype=np.float64)
+    hit = np.zeros(len(results), dtype=bool)
+    hit[matched_results] = True
+    order = np.argsort(-scores, kind="stable")
+    true_positives = np.cumsum(hit[order])
+    recall = true_positives / max(num_gt, 1)
+    precision = true_positives / np.arange(1, len(order) + 1)
+    return recall, precision, scores[order]
+
+
+def pick_frames(dataset, count: int) -> list[dict]:
+    """The ``count`` frames with the most people (the busiest far touchlines), decoded."""
+    if count <= 0 or not len(dataset):
+        return []
+    crowd = np.array([len(dataset.annotations(i)) for i in range(len(dataset))])
+    return [dataset[int(i)] for i in np.argsort(-crowd, kind="stable")[:count]]
+
+
+def log_experiment(
+    cfg: DictConfig,
+    tracker,
+    root: Path,
+    predictions: Mapping[str, Path],
+    evaluation: Mapping,
+    stages: list[dict],
+    out_dir: Path,
+) -> None:
+    """Artifacts of one experiment, plus ``result.json`` in the job folder for the sweep summary."""
+    from synloc_exp.evaluation import export_submission, plot_consistency
+    from synloc_exp.figures import keypoint_figure, pr_curve_figure, strategy_comparison
+
+    task = cfg.task
+    threshold = evaluation["threshold"]
+    for path in predictions.values():
+        tracker.log_artifact(path, "predictions")
+    submissions = {}
+    for split in task.submit_splits:
+        if split in predictions:
+            submissions[split] = export_submission(
+                read_json(predictions[split]), out_dir / f"submission_{split}.zip", score_threshold=threshold
+            )
+            tracker.log_artifact(submissions[split], "submission")
+    curves = {split: pr_curve(annotation_path(root, split), read_json(path)) for split, path in predictions.items()}
+    tracker.log_figure(pr_curve_figure(curves, threshold), "pr_curve.png")
+    for split, consistency in evaluation["consistency"].items():
+        tracker.log_figure(plot_consistency(consistency), f"geometric_consistency_{split}.png")
+    split = task.consistency_splits[0] if task.consistency_splits else task.splits[-1]
+    frames = pick_frames(open_split(cfg, split, root), task.qualitative_frames)
+    results = read_json(predictions[split])
+    if frames:
+        tracker.log_figure(
+            strategy_comparison(frames, {task.experiment: results}, threshold), f"far_touchline_{split}.png"
+        )
+        if cfg.pipeline.position == "keypoint":
+            tracker.log_figure(keypoint_figure(frames, results, threshold), f"keypoints_{split}.png")
+    write_json(out_dir / "stages.json", stages, indent=1)
+    tracker.log_artifact(out_dir / "stages.json")
+    tracker.log_artifact(out_dir / "metrics.json")
+    write_json(
+        out_dir / "result.json",
+        {
+            "experiment": task.experiment,
+            "metrics": evaluation["metrics"],
+            "threshold": threshold,
+            "stages": stages,
+            "outputs": {
+                "root": str(root),
+                "split": split,
+                "predictions": {k: str(v) for k, v in predictions.items()},
+                "threshold": threshold,
+                "data": {"name": cfg.data.name},
+                "frames": task.qualitative_frames,
+            },
+        },
+        indent=1,
+    )
+
+
+def comparison_figure(outputs: Mapping[str, Mapping]):
+    """Figure 3 across experiments from their result files (None when there is nothing to compare)."""
+    from synloc_exp.data.dataset import SynLocDataset
+    from synloc_exp.figures import strategy_comparison
+
+    if not outputs:
+        return None
+    first = next(iter(outputs.values()))
+    split = first["split"]
+    dataset = SynLocDataset(first["root"], split)
+    frames = pick_frames(dataset, first["frames"])
+    if not frames:
+        return None
+    results = {
+        name: read_json(out["predictions"][split]) for name, out in outputs.items() if split in out["predictions"]
+    }
+    return strategy_comparison(frames, results, first["threshold"])

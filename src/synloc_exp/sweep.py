@@ -1,0 +1,136 @@
+"""Sweeps: a parent MLflow run for a Hydra multirun, and the ablation summary written as jobs finish.
+
+``hydra.callbacks.sweep`` (set by the files in ``sweeps/``) points here. Before any job starts, in the
+launching process, the tracking database is created (parallel jobs crash in SQLite's schema migration
+otherwise) together with the parent run; its id reaches the jobs through ``SYNLOC_PARENT_RUN_ID`` (the
+submitit launcher forwards the environment). After every job the summary is rewritten from the results
+the jobs left in the sweep folder, so a failed job still leaves the tables of the others.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+from hydra.core.utils import JobReturn, JobStatus
+from hydra.experimental.callback import Callback
+from omegaconf import DictConfig
+
+from synloc_exp.io import atomic_write, read_json
+from synloc_exp.tracking import MlflowTracker, ensure_experiment
+
+log = logging.getLogger(__name__)
+
+PARENT_ENV = "SYNLOC_PARENT_RUN_ID"
+RESULT_FILE = "result.json"
+
+
+def collect_results(sweep_dir: Path) -> tuple[dict[str, dict], list[dict], dict[str, dict]]:
+    """Per experiment: metrics, stage timings, and artifact paths, from every finished job's result file."""
+    metrics, stages, outputs = {}, [], {}
+    for path in sorted(sweep_dir.glob(f"*/{RESULT_FILE}"), key=lambda p: p.stat().st_mtime):
+        result = read_json(path)
+        metrics[result["experiment"]] = result["metrics"]
+        stages += result["stages"]
+        outputs[result["experiment"]] = result["outputs"]
+    return metrics, stages, outputs
+
+
+class SweepTracking(Callback):
+    """Parent run + summary for a sweep of experiments."""
+
+    def __init__(self, name: str, tracking_uri: str, experiment_name: str, summary_dir: str, enabled: bool = True):
+        self.name = name
+        self.tracking_uri = tracking_uri
+        self.experiment_name = experiment_name
+        self.summary_dir = Path(summary_dir)
+        self.enabled = enabled
+        self.failed: list[str] = []
+
+    def _parent(self) -> MlflowTracker | None:
+        run_id = os.environ.get(PARENT_ENV)
+        return MlflowTracker.attach(self.tracking_uri, run_id) if (self.enabled and run_id) else None
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        if not self.enabled:
+            return
+        from synloc_exp.tracking import git_commit
+
+        ensure_experiment(self.tracking_uri, self.experiment_name)
+        parent = MlflowTracker.start(
+            self.tracking_uri,
+            self.experiment_name,
+            run_name=f"sweep:{self.name}",
+            tags={
+                "sweep": self.name,
+                "scale": config.get("scale_name", ""),
+                "git_commit": git_commit(config.paths.root),
+                "sweep_dir": config.hydra.sweep.dir,
+            },
+        )
+        os.environ[PARENT_ENV] = parent.run_id
+        log.info("sweep %s: parent run %s (%s)", self.name, parent.run_id, self.tracking_uri)
+
+    def on_job_end(self, config: DictConfig, job_return: JobReturn, **kwargs: Any) -> None:
+        if job_return.status == JobStatus.FAILED:
+            self.failed.append(str(job_return.overrides))
+            parent = self._parent()
+            if parent is not None:
+                parent.set_tags({"failed_jobs": "; ".join(self.failed)[:5000]})
+        self.write_summary(config, final=False)
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        self.write_summary(config, final=True)
+        parent = self._parent()
+        if parent is not None:
+            parent.finish("FAILED" if self.failed else "FINISHED")
+
+    def write_summary(self, config: DictConfig, final: bool) -> Path | None:
+        from synloc_exp.summary import render
+
+        sweep_dir = Path(config.hydra.sweep.dir)
+        metrics, stages, outputs = collect_results(sweep_dir)
+        if not metrics:
+            return None
+        header = {
+            "sweep": self.name,
+            "scale": str(config.get("scale_name", "")),
+            "sweep folder": str(sweep_dir),
+            "experiments": ", ".join(metrics),
+            "failed jobs": "; ".join(self.failed) or "none",
+        }
+        text = render(metrics, stages, header)
+        path = sweep_dir / "summary.md"
+        with atomic_write(path) as handle:
+            handle.write(text)
+        self.summary_dir.mkdir(parents=True, exist_ok=True)
+        latest = self.summary_dir / "summary.md"
+        # The latest sweep's summary; every earlier one stays in its own sweep folder.
+        shutil.copyfile(path, latest.with_suffix(".md.part"))
+        os.replace(latest.with_suffix(".md.part"), latest)
+        parent = self._parent()
+        if parent is not None and final:
+            parent.log_artifact(path)
+            parent.log_metrics(
+                {
+                    f"{name}/{key}": value
+                    for name, values in metrics.items()
+                    for key, value in values.items()
+                    if key.startswith("test/")
+                }
+            )
+            self._comparison_figure(parent, outputs)
+        log.info("sweep summary: %s", latest)
+        return latest
+
+    @staticmethod
+    def _comparison_figure(parent: MlflowTracker, outputs: dict[str, dict]) -> None:
+        """The paper's Figure 3: far-touchline detections of C, B2 and A1 side by side."""
+        from synloc_exp.experiment_report import comparison_figure
+
+        figure = comparison_figure({name: outputs[name] for name in ("C", "B2", "A1") if name in outputs})
+        if figure is not None:
+            parent.log_figure(figure, "figure3_far_touchline.png")
