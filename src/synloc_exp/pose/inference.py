@@ -26,7 +26,7 @@ def load_pose_net(checkpoint_path: str | os.PathLike, use_ema: bool = True) -> R
     path = Path(checkpoint_path)
     if not path.is_file():
         raise FileNotFoundError(f"pose checkpoint not found: {path}")
-    checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     if "net_config" not in checkpoint:
         raise ValueError(f"{path}: not a train_pose checkpoint (no 'net_config' entry)")
     net = RTMPose(**checkpoint["net_config"])

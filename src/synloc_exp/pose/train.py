@@ -46,37 +46,43 @@ def _pose_cfg(cfg: DictConfig) -> DictConfig:
 def build_module(cfg: DictConfig) -> PoseModule:
     """The PoseModule of ``cfg.pose`` (with local mmpose initial weights when ``pose.init_checkpoint``)."""
     pose = _pose_cfg(cfg)
-    net = instantiate(pose.net)
+    net = instantiate(pose.net, _convert_="all")
     if pose.get("init_checkpoint"):
         from synloc_exp.models.convert_mmpose import load_mmpose_weights
 
         src_size = pose.get("init_input_size")
         load_mmpose_weights(net, pose.init_checkpoint, src_input_size=tuple(src_size) if src_size else None)
-    return instantiate(pose.module, net=net)
+    return instantiate(pose.module, net=net, _convert_="all")
 
 
-def build_datamodule(cfg: DictConfig, root: Path) -> PoseDataModule:
+def build_datamodule(cfg: DictConfig, root: Path, split: str | None = None) -> PoseDataModule:
+    """The PoseDataModule of ``cfg.pose.data`` on ``root``; the pixel scale is read from ``split``'s frames."""
+    from synloc_exp.data.sources import resolve_scale
+
+    data = _pose_cfg(cfg).data
+    images_root = cfg.data.get("images_root")
+    split = split or data.train_split or data.val_split
+    scale = resolve_scale(Path(root), split, cfg.data.get("scale", 1.0), images_root)
     return instantiate(
-        _pose_cfg(cfg).data,
+        data,
         root=str(root),
         cache_dir=str(cfg.paths.cache_dir),
-        scale=_data_scale(cfg),
-        images_root=cfg.data.get("images_root"),
+        scale=scale,
+        images_root=images_root,
         _convert_="all",
     )
 
 
-def _data_scale(cfg: DictConfig) -> float:
-    scale = cfg.data.get("scale", 1.0)
-    if scale == "auto":
-        raise ValueError("pose training needs a numeric data.scale (got 'auto'); set it explicitly")
-    return float(scale)
+def trainer_config(cfg: DictConfig) -> DictConfig:
+    """The top-level ``trainer`` node with this stage's ``pose.trainer`` values on top."""
+    base = OmegaConf.create(OmegaConf.to_container(cfg.trainer, resolve=True))
+    return OmegaConf.merge(base, _pose_cfg(cfg).get("trainer") or {})
 
 
 def build_trainer(cfg: DictConfig, out_dir: Path, tracker, checkpoint_dir: Path | None = None) -> L.Trainer:
     """cfg.trainer merged with cfg.pose.trainer, logging into the tracker's run, saving to ``checkpoint_dir``."""
     pose = _pose_cfg(cfg)
-    trainer_cfg = OmegaConf.merge(cfg.trainer, pose.get("trainer") or {})
+    trainer_cfg = trainer_config(cfg)
     callbacks = []
     if checkpoint_dir is not None:
         callbacks.append(
@@ -131,14 +137,13 @@ def evaluate_pose(cfg: DictConfig, checkpoint: Path, split: str, tracker=None) -
     """Metrics of a trained checkpoint on ``split`` with ground-truth boxes (``<split>/...`` keys)."""
     from synloc_exp.data.sources import data_root
 
-    pose = _pose_cfg(cfg)
     root = data_root(cfg, [split])
-    datamodule = build_datamodule(cfg, root)
+    datamodule = build_datamodule(cfg, root, split)
     datamodule.splits["test"] = split
     module = build_module(cfg)
     state = torch.load(checkpoint, map_location="cpu", weights_only=True)["state_dict"]
     module.load_state_dict(state)
-    trainer_cfg = OmegaConf.merge(cfg.trainer, pose.get("trainer") or {})
+    trainer_cfg = trainer_config(cfg)
     trainer = instantiate(
         trainer_cfg, logger=False, callbacks=[], enable_checkpointing=False, default_root_dir=str(checkpoint.parent)
     )
