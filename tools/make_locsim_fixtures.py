@@ -14,6 +14,10 @@ camera of shared/synloc-example: nested keypoints, no iscrowd, image and annotat
 tests/fixtures/locsim/cases.json: per case the results, the evaluation settings and the devkit's
 ``stats`` (12 COCO values with LocSim in place of IoU, then precision, recall, F1, score threshold and
 frame accuracy at LocSim 0.5), plus xtcocotools' 12 box statistics for the box case.
+
+``--score GT RESULTS [--tau T]`` instead times the devkit on one ground truth / results pair (json files;
+the clock runs from the loaded dicts, as benchmarks/bench_evaluation.py times ours) and prints
+``{"seconds": ..., "stats": [...]}``: the benchmark calls it this way through a subprocess.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import json
 import math
 import random
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -159,20 +164,37 @@ def devkit_gt(gt):
     """The ground truth as the scorer loads it: flat keypoints and iscrowd = 0 (xtcocotools needs it)."""
     data = copy.deepcopy(gt)
     for ann in data["annotations"]:
-        ann["keypoints"] = [v for point in ann["keypoints"] for v in point]
+        if ann.get("keypoints") and isinstance(ann["keypoints"][0], list):
+            ann["keypoints"] = [v for point in ann["keypoints"] for v in point]
         ann["iscrowd"] = 0
     return data
 
 
-def run_devkit(gt, results, *, tau, score_threshold=None, keypoint_index=None, surrogate=False):
+def devkit_results(results):
     res = copy.deepcopy(results)
     if res and "bbox" not in res[0] and "keypoints" not in res[0]:
         # loadRes gives ids and areas only to box, segmentation and keypoint results.
         for j, r in enumerate(res):
             r["id"], r["area"] = j + 1, 0.0
+    return res
+
+
+def run_devkit(gt, results, *, tau, score_threshold=None, keypoint_index=None, surrogate=False):
+    return devkit_stats(
+        devkit_gt(gt),
+        devkit_results(results),
+        tau=tau,
+        score_threshold=score_threshold,
+        keypoint_index=keypoint_index,
+        surrogate=surrogate,
+    )
+
+
+def devkit_stats(gt, res, *, tau, score_threshold=None, keypoint_index=None, surrogate=False):
+    """The devkit's stats on inputs already in its format (it mutates them)."""
     with contextlib.redirect_stdout(io.StringIO()):
         coco_gt = COCO()
-        coco_gt.dataset = devkit_gt(gt)
+        coco_gt.dataset = gt
         coco_gt.createIndex()
         coco_dt = coco_gt.loadRes(res) if res else COCO()
         ev = (BBoxLocSimCOCOeval if surrogate else LocSimCOCOeval)(coco_gt, coco_dt, "bbox")
@@ -268,5 +290,24 @@ def main() -> None:
     assert all(math.isfinite(s) or math.isnan(s) for c in out for s in c.get("stats", []))
 
 
+def score(argv: list[str]) -> None:
+    import argparse
+
+    parser = argparse.ArgumentParser(description="time the devkit's LocSimCOCOeval on one gt/results pair")
+    parser.add_argument("gt")
+    parser.add_argument("results")
+    parser.add_argument("--tau", type=float, default=1.0)
+    args = parser.parse_args(argv)
+    gt = json.loads(Path(args.gt).read_text())
+    results = json.loads(Path(args.results).read_text())
+    gt, results = devkit_gt(gt), devkit_results(results)
+    start = time.perf_counter()
+    stats = devkit_stats(gt, results, tau=args.tau)
+    print(json.dumps({"seconds": time.perf_counter() - start, "stats": stats}))
+
+
 if __name__ == "__main__":
-    main()
+    if sys.argv[1:2] == ["--score"]:
+        score(sys.argv[2:])
+    else:
+        main()

@@ -1,0 +1,20 @@
+# @package task
+# Score a predictions file as the SynLoc server does: mAP-LocSim, precision, recall, F1 and frame accuracy at
+# tau 1 and 5, at the score threshold chosen on val (val_metrics) or given, else the best-F1 one at tau 1
+# (reused for every tau); plus box AP, the bbox surrogate and the geometric consistency when the
+# predictions allow them, and optionally the Codabench zip.
+name: evaluate
+fn: synloc_exp.tasks.evaluate.run
+split: ${split}
+gt: null                            # annotation file; null: the configured data's <split> annotations
+predictions: null                   # results json (required)
+val_metrics: null                   # metrics.json of a val evaluation (or a submission's metadata.json)
+score_threshold: null               # overrides val_metrics
+position_from_keypoint_index: null  # null: position_on_pitch; 1: ray-cast the pelvis_ground keypoint
+taus: [1.0, 5.0]
+boxes: auto                         # auto: when every prediction has a bbox
+bbox_surrogate: auto                # auto: when every prediction has a bbox
+geometric_consistency: auto         # auto: when the predictions have two keypoints and the GT keypoints_3d
+consistency_bin_width: 1.0          # metres
+near_field: [7.0, 12.0]             # metres
+submission: null                    # path of a Codabench zip to write (results.json + metadata.json)
