@@ -566,7 +566,9 @@ def _evaluate_prepared(prep: Prepared, tau: float, score_threshold: float | None
     n_images = len(prep.image_ids)
     match = greedy_match(prep, tau)
     matched = match >= 0
-    dt_ignore = np.where(matched, prep.gt_ignore[np.maximum(match, 0)], prep.dt_area_ignore[None, :])
+    # A matched detection inherits its ground truth's ignore flag (index -1 reads the appended False).
+    gt_ignore = np.append(prep.gt_ignore, False)[match]
+    dt_ignore = np.where(matched, gt_ignore, prep.dt_area_ignore[None, :])
     gt_count = np.bincount(prep.gt_image, minlength=n_images)
     dt_count = np.bincount(prep.dt_image, minlength=n_images)
     evaluated = (gt_count > 0) | (dt_count > 0)
