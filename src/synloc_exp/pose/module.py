@@ -139,12 +139,19 @@ class PoseModule(L.LightningModule):
             return
         m = (1 - self.ema_momentum) * math.exp(-float(1 + self.ema_steps.item()) / self.ema_gamma)
         m += self.ema_momentum
-        for ema, src in zip(self.ema_net.state_dict().values(), self.net.state_dict().values(), strict=True):
-            if ema.dtype.is_floating_point:
-                ema.mul_(1 - m).add_(src, alpha=m)
-            else:
-                ema.copy_(src)
+        floats, counters = self._ema_pairs()
+        torch._foreach_lerp_(floats[0], floats[1], m)
+        for ema, src in counters:
+            ema.copy_(src)
         self.ema_steps += 1
+
+    def _ema_pairs(self):
+        """(EMA, source) tensors: floating ones (lerped, BN statistics included) and integer counters."""
+        ema, src = self.ema_net.state_dict(), self.net.state_dict()
+        floats = [k for k in ema if ema[k].dtype.is_floating_point]
+        return ([ema[k] for k in floats], [src[k] for k in floats]), [
+            (ema[k], src[k]) for k in ema if not ema[k].dtype.is_floating_point
+        ]
 
     def configure_optimizers(self):
         optimizer = self.optimizer_factory(parameter_groups(self.net, self._weight_decay(), self.no_decay_norm_bias))

@@ -1,0 +1,127 @@
+"""Pose model throughput: training crops/s (data pipeline alone, and with the model), and batched
+inference against one crop at a time, at the demo recipe's size (RTMPose-t, 96x128 input).
+
+Runs on a small temporary SynLoc-format split of random 960x540 frames (the crop cache is built once in
+the temporary folder, as training does, and is not part of the timings).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from functools import partial
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from synloc_exp.data import SynLocDataset, dataset_fingerprint, write_annotations
+from synloc_exp.models.rtmpose import RTMPose
+from synloc_exp.pose.data import AugmentSettings, CropSettings, PoseCropDataset, build_crop_cache
+from synloc_exp.pose.inference import estimate
+from synloc_exp.pose.module import PoseModule, parameter_groups
+
+INPUT_SIZE = (96, 128)
+FRAME_W, FRAME_H = 960, 540
+NUM_FRAMES, PEOPLE = 8, 16
+
+
+def _fake_split(root: Path, rng: np.random.Generator) -> list[np.ndarray]:
+    """Frames with coloured person-sized rectangles; annotations valid in the SynLoc format."""
+    (root / "train").mkdir(parents=True)
+    camera = np.concatenate([np.eye(3), [[0.0], [0.0], [10.0]]], axis=1)
+    poly = np.zeros(9)
+    poly[-2] = 1.0
+    images, annotations, boxes = [], [], []
+    for f in range(NUM_FRAMES):
+        frame = rng.integers(0, 255, (FRAME_H, FRAME_W, 3), dtype=np.uint8)
+        frame_boxes = []
+        for _ in range(PEOPLE):
+            h = float(rng.uniform(30, 90))
+            w = h * 0.4
+            x, y = float(rng.uniform(0, FRAME_W - w)), float(rng.uniform(0, FRAME_H - h))
+            cv2.rectangle(
+                frame, (int(x), int(y)), (int(x + w), int(y + h)), tuple(int(c) for c in rng.integers(0, 255, 3)), -1
+            )
+            frame_boxes.append([x, y, x + w, y + h])
+            annotations.append(
+                {
+                    "id": len(annotations) + 1,
+                    "image_id": f + 1,
+                    "category_id": 1,
+                    "bbox": [x, y, w, h],
+                    "keypoints": [x + w / 2, y + h / 2, 1, x + w / 2, y + h, 1],
+                    "position_on_pitch": [0.0, 0.0],
+                }
+            )
+        cv2.imwrite(str(root / "train" / f"{f + 1:06d}.jpg"), frame)
+        images.append(
+            {
+                "id": f + 1,
+                "file_name": f"{f + 1:06d}.jpg",
+                "width": FRAME_W,
+                "height": FRAME_H,
+                "camera_matrix": camera.tolist(),
+                "dist_poly": poly.tolist(),
+                "undist_poly": poly.tolist(),
+            }
+        )
+        boxes.append(np.array(frame_boxes))
+    write_annotations(root / "annotations" / "train.json", {"images": images, "annotations": annotations})
+    return boxes
+
+
+def _rate(fn, items: int, repeats: int = 3) -> float:
+    fn()  # warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return items / best
+
+
+def run(report) -> None:
+    rng = np.random.default_rng(0)
+    torch.manual_seed(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "data"
+        boxes = _fake_split(root, rng)
+        dataset = SynLocDataset(root, "train")
+        cache = build_crop_cache(
+            dataset, Path(tmp) / "cache", dataset_fingerprint(root, "train"), CropSettings(INPUT_SIZE)
+        )
+        crops = PoseCropDataset(cache, AugmentSettings())
+        loader = torch.utils.data.DataLoader(crops, batch_size=32, shuffle=True, num_workers=0)
+        report(
+            "train data pipeline (augmented crops, 1 process)",
+            _rate(lambda: [b for b in loader], len(crops)),
+            "crops/s",
+        )
+
+        net = RTMPose.from_preset("t", input_size=INPUT_SIZE)
+        module = PoseModule(net=net, optimizer=partial(torch.optim.AdamW, lr=1e-3), ema_momentum=2e-4)
+        optimizer = torch.optim.AdamW(parameter_groups(net, 0.05), lr=1e-3)
+        batches = [b for _, b in zip(range(2), loader, strict=False)]
+
+        def train_steps():
+            net.train()
+            for batch in batches:
+                loss = module.loss(net(batch["image"].float()), batch)
+                optimizer.zero_grad()
+                loss.backward()
+                optimizer.step()
+                module.on_train_batch_end(None, batch, 0)
+
+        report("train step incl. EMA (RTMPose-t 96x128, batch 32)", _rate(train_steps, 64, repeats=2), "crops/s")
+
+        frames = [dataset[i]["image"] for i in range(4)]
+        frame_boxes = boxes[:4]
+        n = sum(len(b) for b in frame_boxes)
+        net.eval()
+        batched = _rate(lambda: estimate(net, frames, frame_boxes, batch_size=64), n)
+        single = _rate(lambda: estimate(net, frames[:1], [frame_boxes[0]], batch_size=1), len(frame_boxes[0]), 2)
+        report("inference batched (64 crops / pass, flip test)", batched, "crops/s")
+        report("inference one crop at a time (flip test)", single, "crops/s")
+        report("inference batched vs one at a time", batched / single, "x")
