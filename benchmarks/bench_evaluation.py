@@ -5,7 +5,8 @@ so it cannot be imported in the project's venv. When a devkit venv exists (``SYN
 default ``/tmp/venv-devkit/bin/python``; see tools/make_locsim_fixtures.py for how to make one), it is
 timed in a subprocess on the same data through ``tools/make_locsim_fixtures.py --score``, and the ratio
 and the largest difference between the two sets of statistics are reported; otherwise only our times.
-Both clocks start from the loaded json (no file parsing); ours is the best of three runs.
+Both clocks start from the loaded json (no file parsing); ours is the best of three runs. Keypoint mode
+(ray casting keypoint 1 with the real example camera of the golden fixtures) is timed for ours only.
 """
 
 from __future__ import annotations
@@ -72,6 +73,29 @@ def synthetic_case(seed: int = 0) -> tuple[dict, list[dict]]:
     return {"images": images, "annotations": annotations, "categories": [{"id": 1, "name": "person"}]}, results
 
 
+def keypoint_case(gt: dict, results: list[dict], seed: int = 1) -> tuple[dict, list[dict]]:
+    """The same case with calibrated 4K images and keypoint results instead of positions."""
+    camera = json.loads((ROOT / "tests" / "fixtures" / "locsim" / "gt.json").read_text())["images"][0]
+    rng = np.random.default_rng(seed)
+    images = [dict(camera, id=im["id"], file_name=im["file_name"]) for im in gt["images"]]
+    uv = np.stack([rng.uniform(200, 3600, len(results)), rng.uniform(900, 2100, len(results))], axis=1)
+    keypoints = [[u, v - 60.0, 1.0, u, v, 1.0] for u, v in uv.tolist()]
+    out = [
+        {k: r[k] for k in ("image_id", "category_id", "score")} | {"keypoints": kp}
+        for r, kp in zip(results, keypoints, strict=True)
+    ]
+    return dict(gt, images=images), out
+
+
+def best_of(fn, n: int = 3) -> tuple[float, dict]:
+    times, out = [], None
+    for _ in range(n):
+        start = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - start)
+    return min(times), out
+
+
 def devkit(gt: dict, results: list[dict], tau: float) -> dict | None:
     if not DEVKIT_PYTHON.exists():
         return None
@@ -100,18 +124,15 @@ def devkit(gt: dict, results: list[dict], tau: float) -> dict | None:
 def run(report) -> None:
     gt, results = synthetic_case()
     case = f"{N_IMAGES}x{N_PEOPLE}x{N_DETECTIONS}"
-    for tau in (1.0,):
-        times = []
-        for _ in range(3):
-            start = time.perf_counter()
-            ours = evaluate_locsim(gt, results, tau=tau)
-            times.append(time.perf_counter() - start)
-        ours_s = min(times)
-        report(f"evaluate_locsim {case} tau={tau:g}", ours_s, "s")
-        reference = devkit(gt, results, tau)
-        if reference is None:
-            continue
-        report(f"devkit LocSimCOCOeval {case} tau={tau:g}", reference["seconds"], "s")
-        report(f"speed-up over the devkit, tau={tau:g}", reference["seconds"] / ours_s, "x")
-        diff = max(abs(ours[k] - reference["stats"][i]) for k, i in DEVKIT_INDEX.items())
-        report(f"max |ours - devkit| over the stats, tau={tau:g}", diff, "abs")
+    ours_s, ours = best_of(lambda: evaluate_locsim(gt, results, tau=1.0))
+    report(f"evaluate_locsim {case} tau=1", ours_s, "s")
+    kp_gt, kp_results = keypoint_case(gt, results)
+    kp_s, _ = best_of(lambda: evaluate_locsim(kp_gt, kp_results, tau=1.0, position_from_keypoint_index=1))
+    report(f"evaluate_locsim {case} keypoint mode tau=1", kp_s, "s")
+    reference = devkit(gt, results, 1.0)
+    if reference is None:
+        return
+    report(f"devkit LocSimCOCOeval {case} tau=1", reference["seconds"], "s")
+    report("speed-up over the devkit, tau=1", reference["seconds"] / ours_s, "x")
+    diff = max(abs(ours[k] - reference["stats"][i]) for k, i in DEVKIT_INDEX.items())
+    report("max |ours - devkit| over the stats, tau=1", diff, "abs")

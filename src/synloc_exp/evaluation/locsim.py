@@ -160,20 +160,25 @@ def normalized_pixels_float32(pixels_uv: np.ndarray, width: np.ndarray, height: 
     return ((np.asarray(pixels_uv, dtype=np.float64) - centre) / w).astype(np.float32)
 
 
-def image_to_ground(camera_matrix: np.ndarray, undist_poly: np.ndarray, normalized: np.ndarray) -> np.ndarray:
-    """Per-point cameras: (N, 3, 4) matrices, (N, K) undistortion polys, (N, 2) normalized -> (N, 2) metres.
+def image_to_ground(
+    camera_matrix: np.ndarray, undist_poly: np.ndarray, normalized: np.ndarray, camera_index: np.ndarray | None = None
+) -> np.ndarray:
+    """(C, 3, 4) cameras, (C, K) undistortion polys, (N, 2) normalized points -> (N, 2) metres on the pitch.
 
-    The devkit's ``image_to_ground``: undistort, then the inverse of the ground homography (columns 0, 1, 3).
-    Like the devkit (and unlike :func:`synloc_exp.geometry.ray_cast_to_ground`) rays that miss the pitch are
-    not flagged: the metric scores whatever point the homography gives.
+    Point ``n`` uses camera ``camera_index[n]`` (default: C == N, camera n). The devkit's ``image_to_ground``:
+    undistort, then the inverse of the ground homography (columns 0, 1, 3). Like the devkit (and unlike
+    :func:`synloc_exp.geometry.ray_cast_to_ground`) rays that miss the pitch are not flagged: the metric
+    scores whatever point the homography gives.
     """
+    index = np.arange(len(normalized)) if camera_index is None else np.asarray(camera_index)
     n = np.asarray(normalized, dtype=np.float64)
     r_img = np.sqrt((n**2).sum(-1))
+    poly = undist_poly[index]
     angle = np.zeros_like(r_img)
-    for column in range(undist_poly.shape[1]):
-        angle = angle * r_img + undist_poly[:, column]
+    for column in range(poly.shape[1]):
+        angle = angle * r_img + poly[:, column]
     undistorted = n * (np.tan(angle) / np.maximum(r_img, 1e-12))[:, None]
-    homography_inv = np.linalg.inv(camera_matrix[:, :, [0, 1, 3]])
+    homography_inv = np.linalg.inv(camera_matrix[:, :, [0, 1, 3]])[index]
     hom = np.concatenate([undistorted, np.ones((len(n), 1))], axis=1)
     ground = np.einsum("nij,nj->ni", homography_inv, hom)
     return ground[:, :2] / ground[:, 2:3]
@@ -217,11 +222,12 @@ def result_areas(items: Sequence[Mapping], first: Mapping | None) -> np.ndarray:
     if first is not None and first.get("bbox"):
         return np.asarray([r["bbox"][2] * r["bbox"][3] for r in items], dtype=np.float64)
     if first is not None and "keypoints" in first:
-        out = []
-        for r in items:
-            kp = np.asarray(r["keypoints"], dtype=np.float64).reshape(-1, 3)
-            out.append(np.ptp(kp[:, 0]) * np.ptp(kp[:, 1]))
-        return np.asarray(out, dtype=np.float64)
+        try:
+            kp = np.asarray([r["keypoints"] for r in items], dtype=np.float64).reshape(len(items), -1, 3)
+            return np.ptp(kp[:, :, 0], axis=1) * np.ptp(kp[:, :, 1], axis=1)
+        except ValueError:  # keypoint lists of different lengths
+            kps = [np.asarray(r["keypoints"], dtype=np.float64).reshape(-1, 3) for r in items]
+            return np.asarray([np.ptp(k[:, 0]) * np.ptp(k[:, 1]) for k in kps], dtype=np.float64)
     return np.asarray([r.get("area", 0.0) for r in items], dtype=np.float64)
 
 
@@ -364,12 +370,16 @@ def detection_positions(
         uv = np.stack([box[:, 0] + box[:, 2] / 2, box[:, 1] + box[:, 3]], axis=1)
     else:
         raise ValueError(f"unknown position source {position!r}")
-    cameras = np.asarray([image["camera_matrix"] for image in images], dtype=np.float64).reshape(n, -1, 4)[:, :3]
-    polys = np.asarray([image["undist_poly"] for image in images], dtype=np.float64).reshape(n, -1)
-    width = np.asarray([image["width"] for image in images], dtype=np.float64)
-    height = np.asarray([image["height"] for image in images], dtype=np.float64)
+    # Calibrations are read once per distinct image entry, then gathered per detection.
+    slot: dict[int, int] = {}
+    which = np.asarray([slot.setdefault(id(image), len(slot)) for image in images], dtype=np.int64)
+    distinct = list({id(image): image for image in images}.values())
+    cameras = np.asarray([im["camera_matrix"] for im in distinct], dtype=np.float64).reshape(len(distinct), -1, 4)
+    polys = np.asarray([im["undist_poly"] for im in distinct], dtype=np.float64).reshape(len(distinct), -1)
+    width = np.asarray([im["width"] for im in distinct], dtype=np.float64)[which]
+    height = np.asarray([im["height"] for im in distinct], dtype=np.float64)[which]
     with np.errstate(divide="ignore", invalid="ignore"):
-        xy = image_to_ground(cameras, polys, normalized_pixels_float32(uv, width, height))
+        xy = image_to_ground(cameras[:, :3], polys, normalized_pixels_float32(uv, width, height), which)
     bad = np.flatnonzero(~np.isfinite(xy).all(1))
     if len(bad):
         j = int(bad[0])
