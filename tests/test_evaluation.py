@@ -235,6 +235,10 @@ def test_keypoint_mode_needs_the_keypoint(tmp_path):
     bad = {"image_id": 0, "category_id": 1, "score": 0.5, "keypoints": [1.0, 2.0, 1.0]}
     with pytest.raises(EvaluationInputError, match=r"results\[0\].*'keypoints'.*keypoint 1"):
         evaluate_locsim(gt, [bad], position_from_keypoint_index=1)
+    good = bad | {"keypoints": [1.0, 2.0, 1.0, 3.0, 4.0, 1.0]}
+    del gt["images"][0]["undist_poly"]
+    with pytest.raises(EvaluationInputError, match=r"images \(id 0\): field 'undist_poly'"):
+        evaluate_locsim(gt, [good], position_from_keypoint_index=1)
     path = tmp_path / "results.json"
     path.write_text(json.dumps({"not": "a list"}))
     with pytest.raises(EvaluationInputError, match="results.json: expected a json list"):

@@ -374,6 +374,13 @@ def detection_positions(
     slot: dict[int, int] = {}
     which = np.asarray([slot.setdefault(id(image), len(slot)) for image in images], dtype=np.int64)
     distinct = list({id(image): image for image in images}.values())
+    for im in distinct:
+        for field in ("camera_matrix", "undist_poly", "width", "height"):
+            if field not in im:
+                raise EvaluationInputError(
+                    f"ground truth: images (id {im.get('id', '?')}): field {field!r}: expected the calibration "
+                    f"needed to ray-cast the detections' {position} to the ground"
+                )
     cameras = np.asarray([im["camera_matrix"] for im in distinct], dtype=np.float64).reshape(len(distinct), -1, 4)
     polys = np.asarray([im["undist_poly"] for im in distinct], dtype=np.float64).reshape(len(distinct), -1)
     width = np.asarray([im["width"] for im in distinct], dtype=np.float64)[which]
