@@ -6,6 +6,8 @@ defaults:
   - trainer: default
   - logger: mlflow
   - hydra: default
+  - detector: default
+  - pose: default
   - tiling: full
   - pipeline: default
   - task: inspect_data

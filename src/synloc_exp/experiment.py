@@ -157,6 +157,8 @@ def build_localizer(cfg: DictConfig, detector_checkpoint: Path | None = None, po
         pose=pose,
         detector_input_size=cfg.detector.input_size,
         detector_batch_size=p.detector_batch_size,
+        detector_nms_iou=cfg.detector.inference.nms_iou_threshold,
+        detector_max_detections=cfg.detector.inference.max_detections,
         pose_batch_size=p.pose_batch_size,
         position=p.position,
         score_mode=p.score_mode,
@@ -236,7 +238,7 @@ def evaluate_splits(cfg: DictConfig, root: Path, predictions: Mapping[str, Path]
                 {f"{split}/{BOX_METRIC_NAMES[k]}": float(v) for k, v in boxes.items() if k in BOX_METRIC_NAMES}
             )
         if needs_pose(cfg) and split in exp.consistency_splits:
-            consistency[split] = geometric_consistency(gt, results, tau=1.0)
+            consistency[split] = geometric_consistency(gt, results, tau=1.0, score_threshold=threshold)
             metrics.update({f"{split}/gc_{k}": float(v) for k, v in consistency[split].metrics.items()})
     write_json(out_dir / "metrics.json", metrics, indent=1)
     return {"metrics": metrics, "threshold": threshold, "consistency": consistency}

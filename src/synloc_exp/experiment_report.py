@@ -50,7 +50,7 @@ def log_experiment(
     out_dir: Path,
 ) -> None:
     """Artifacts of one experiment, plus ``result.json`` in the job folder for the sweep summary."""
-    from synloc_exp.evaluation import export_submission, plot_consistency
+    from synloc_exp.evaluation import export_submission, plot_geometric_consistency
     from synloc_exp.figures import keypoint_figure, pr_curve_figure, strategy_comparison
 
     task = cfg.task
@@ -67,7 +67,7 @@ def log_experiment(
     curves = {split: pr_curve(annotation_path(root, split), read_json(path)) for split, path in predictions.items()}
     tracker.log_figure(pr_curve_figure(curves, threshold), "pr_curve.png")
     for split, consistency in evaluation["consistency"].items():
-        tracker.log_figure(plot_consistency(consistency), f"geometric_consistency_{split}.png")
+        tracker.log_figure(plot_geometric_consistency(consistency), f"geometric_consistency_{split}.png")
     split = task.consistency_splits[0] if task.consistency_splits else task.splits[-1]
     frames = pick_frames(open_split(cfg, split, root), task.qualitative_frames)
     results = read_json(predictions[split])

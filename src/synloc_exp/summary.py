@@ -48,7 +48,7 @@ PAPER_TABLE2 = {
     ),
 }
 TABLE2_ORDER = ("B1", "C", "B2", "A2", "A1")
-PAPER_GEOMETRY = {"gc_curve_mae_px": 0.333, "gc_pearson": 0.8963, "gc_bias_px": -1.214, "gc_near_mae_px": 24.830}
+PAPER_GEOMETRY = {"gc_curve_mae_px": 0.333, "gc_pearson": 0.8963, "gc_bias_px": -1.214, "gc_near_field_mae_px": 24.830}
 PAPER_UPPER_BOUND = {"A1": 0.9744, "GT": 0.9886}
 LOCSIM_COLUMNS = (
     ("LocSim t=1", "map_locsim"),
@@ -156,7 +156,7 @@ def geometry_table(results: Mapping[str, Mapping[str, float]], experiment: str =
         "gc_curve_mae_px": "curve MAE (px)",
         "gc_pearson": "Pearson correlation",
         "gc_bias_px": "mean signed bias (px)",
-        "gc_near_mae_px": "near-field MAE (px)",
+        "gc_near_field_mae_px": "near-field MAE (px)",
     }
     rows = [[label, _fmt(metrics.get(f"{split}/{key}")), _fmt(PAPER_GEOMETRY[key])] for key, label in labels.items()]
     return _table(["metric", f"{experiment} (this run)", "paper"], rows)
