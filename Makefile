@@ -6,9 +6,11 @@ SCALE  ?= demo
 PORT   ?= 5000
 DB     := $(CURDIR)/mlflow.db
 ONLY   ?=
+ARGS   ?=
+DEVKIT ?= /tmp/venv-devkit
 
 .DEFAULT_GOAL := help
-.PHONY: help install test test-slow lint format bench ui demo ablations clean distclean
+.PHONY: help install test test-slow lint format bench ui demo ablations devkit-venv clean distclean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  %-12s %s\n", $$1, $$2}'
@@ -37,14 +39,19 @@ format: $(STAMP) ## apply ruff's fixes and formatting
 bench: $(STAMP) ## print the benchmark figures (ONLY=name runs one file)
 	$(PY) benchmarks/run.py $(ONLY)
 
-ui: $(STAMP) ## open the MLflow UI on the project's tracking database (http://127.0.0.1:$(PORT))
+ui: $(STAMP) ## open the MLflow UI on the project's tracking database (http://127.0.0.1:5000, PORT=...)
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(DB) --host 127.0.0.1 --port $(PORT)
 
 demo: $(STAMP) ## one experiment end to end (A1, demo scale)
 	$(PY) -m synloc_exp +experiment=A1 scale=$(SCALE)
 
 ablations: $(STAMP) ## the paper's ablation matrix (SCALE=demo|smoke|paper); tables in outputs/ablations/summary.md
-	$(PY) -m synloc_exp.sweep ablations scale=$(SCALE)
+	$(PY) -m synloc_exp +sweeps=ablations scale=$(SCALE) $(ARGS)
+
+devkit-venv: $(STAMP) ## a venv with the SynLoc devkit's own scorer (numpy<2), for golden fixtures and bench ratios
+	python3 -m venv $(DEVKIT)
+	$(DEVKIT)/bin/pip install "numpy<2" xtcocotools==1.14.3 sskit==0.6.0 scipy pillow
+	echo "$(CURDIR)/$(VENV)/lib/python3.11/site-packages" > $(DEVKIT)/lib/python3.11/site-packages/zz_main.pth
 
 clean: ## remove run outputs and tool caches (keeps data, stage cache and the MLflow database)
 	rm -rf outputs multirun .pytest_cache .ruff_cache .hypothesis
