@@ -1,0 +1,37 @@
+"""``task=generate_data``: generate the synthetic benchmark of ``data=synthetic`` (or reuse it) and log stats."""
+
+from __future__ import annotations
+
+import logging
+
+from omegaconf import DictConfig, OmegaConf
+
+from synloc_exp.data.dataset import SynLocDataset, dataset_fingerprint
+from synloc_exp.data.synthetic import MANIFEST, ensure_dataset
+from synloc_exp.tasks.inspect_data import split_statistics, summarize
+from synloc_exp.visualize import montage
+
+log = logging.getLogger(__name__)
+
+
+def run(cfg: DictConfig, tracker) -> dict[str, float]:
+    if cfg.data.name != "synthetic":
+        raise ValueError(f"task=generate_data needs data=synthetic, got data={cfg.data.name}")
+    splits = list(cfg.task.splits)
+    data = OmegaConf.to_container(cfg.data, resolve=True)
+    root = ensure_dataset(data, cfg.paths.data_dir, splits=splits, overwrite=bool(cfg.task.overwrite))
+    tracker.set_tags({"data_root": str(root)})
+    tracker.log_artifact(root / MANIFEST)
+    metrics: dict[str, float] = {}
+    for split in splits:
+        dataset = SynLocDataset(root, split)
+        metrics.update(summarize(split_statistics(dataset), split))
+        tracker.set_tags({f"data_fingerprint.{split}": dataset_fingerprint(root, split)})
+        if len(dataset) and cfg.task.montage_frames:
+            tracker.log_figure(
+                montage(dataset, n=min(int(cfg.task.montage_frames), len(dataset))), f"montage_{split}.png"
+            )
+    for key, value in metrics.items():
+        log.info("%s = %.4g", key, value)
+    log.info("synthetic benchmark: %s", root)
+    return metrics
