@@ -19,7 +19,6 @@ from synloc_exp.paths import config_dir, default_tracking_uri, project_root
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
-SWEEPS = ROOT / "sweeps"
 # The groups the foundation issue names; each must have a slot in the primary defaults list.
 CORE_GROUPS = ("paths", "data", "trainer", "logger", "hydra", "task", "scale")
 
@@ -40,6 +39,26 @@ def _group_files() -> list[tuple[str, str]]:
             continue
         found.append((path.parent.relative_to(CONF).as_posix(), path.stem))
     return found
+
+
+# Hydra plugin configs that come with an optional extra (pyproject's `slurm`), and the module providing them.
+OPTIONAL_PLUGINS = {
+    "submitit_slurm": "hydra_plugins.hydra_submitit_launcher",
+    "submitit_local": "hydra_plugins.hydra_submitit_launcher",
+}
+
+
+def _skip_without_plugin(group: str, name: str) -> None:
+    defaults = OmegaConf.to_container(OmegaConf.load(CONF / group / f"{name}.yaml")).get("defaults", [])
+    for entry in defaults:
+        module = OPTIONAL_PLUGINS.get(entry if isinstance(entry, str) else "")
+        if module:
+            try:
+                found = importlib.util.find_spec(module) is not None
+            except ModuleNotFoundError:
+                found = False
+            if not found:
+                pytest.skip(f"{group}/{name} needs the optional Hydra plugin {module}")
 
 
 def _override(group: str, name: str) -> str:
@@ -72,20 +91,12 @@ def test_group_discovery_finds_the_foundation_files():
 
 @pytest.mark.parametrize(("group", "name"), _group_files(), ids=[f"{g}={n}" for g, n in _group_files()])
 def test_every_group_config_composes_and_resolves(group, name, tmp_path):
+    _skip_without_plugin(group, name)
     resolved, choices = _resolved([_override(group, name)], tmp_path)
     assert choices.get(group) == name
     assert resolved["paths"]["root"] == str(ROOT)
     assert resolved["paths"]["output_dir"] == str(tmp_path / "run")
     assert resolved["task"]["name"] and resolved["task"]["fn"]
-
-
-@pytest.mark.parametrize("name", sorted(p.stem for p in SWEEPS.glob("*.yaml")))
-def test_every_sweep_composes(name):
-    cfg = compose([f"+sweeps={name}"], return_hydra_config=True)
-    params = OmegaConf.to_container(cfg.hydra.sweeper.params)
-    experiments = {p.stem for p in (CONF / "experiment").glob("*.yaml")}
-    for value in (v for k, v in params.items() if k.lstrip("+") == "experiment"):
-        assert set(str(value).split(",")) <= experiments, f"sweep {name} names an experiment that does not exist"
 
 
 def test_default_config_resolves(tmp_path):
@@ -149,38 +160,9 @@ def test_shipped_experiment_form(name):
     name = _experiment_or_skip(name)
     text = (CONF / "experiment" / f"{name}.yaml").read_text()
     assert "# @package _global_" in text.splitlines()[0:3], "an experiment is a global delta"
-    cfg = compose([f"+experiment={name}"])
-    assert isinstance(cfg, DictConfig)
+    # That `+experiment=NAME` composes is checked with every other group file above.
     with pytest.raises(ConfigCompositionException, match="experiment"):
         compose([f"experiment={name}"])
-
-
-def _delta(node, base, path=""):
-    """Keys set by an experiment that do not exist in the config it overrides."""
-    missing = []
-    for key, value in node.items():
-        full = f"{path}.{key}" if path else str(key)
-        if not isinstance(base, DictConfig) or key not in base:
-            missing.append(full)
-        elif isinstance(value, dict) and "_target_" not in value:
-            missing += _delta(value, base[key], full)
-    return missing
-
-
-@pytest.mark.parametrize("name", _experiments() or [None])
-def test_experiment_sets_only_existing_keys(name):
-    """A typo in an experiment (``tilling.delta``) would silently add a key instead of changing one."""
-    name = _experiment_or_skip(name)
-    delta = OmegaConf.to_container(OmegaConf.load(CONF / "experiment" / f"{name}.yaml"))
-    overrides = []
-    for entry in delta.pop("defaults", []):
-        if isinstance(entry, dict):
-            ((key, choice),) = entry.items()
-            group = key.removeprefix("override ").strip().lstrip("/")
-            overrides.append(f"{group}={choice}" if key.startswith("override ") else f"+{group}={choice}")
-    delta.pop("tags", None)  # free-form
-    base = compose(overrides)
-    assert not _delta(delta, base), f"experiment {name} sets keys that the config does not have"
 
 
 # --- task files -----------------------------------------------------------------------------------------

@@ -150,6 +150,21 @@ def test_scene_missing_a_file(example_dir, tmp_path):
     assert not (tmp_path / "out" / "annotations" / "val.json").exists()
 
 
+@pytest.mark.xfail(
+    strict=True, reason="overwrite=True deletes the frames first and keeps the old annotation file if conversion fails"
+)
+def test_failed_overwrite_leaves_no_annotation_file_without_its_frames(example_dir, tmp_path):
+    ann_file = convert_scenes([example_dir, example_dir], tmp_path / "out", "val")
+    broken = _linked_scene(example_dir, tmp_path / "broken")
+    (broken / "lens.json").unlink()
+    with pytest.raises(SynLocFormatError):
+        convert_scenes([broken], tmp_path / "out", "val", overwrite=True)
+    if ann_file.exists():
+        # Whatever is left must be a split a reader can trust.
+        for image in json.loads(ann_file.read_text())["images"]:
+            assert (tmp_path / "out" / "val" / image["file_name"]).is_file(), f"{image['file_name']} is gone"
+
+
 def test_camera_matches_camera_from_lens(raw, example_dir):
     matrix, dist, undist = camera_from_lens(
         np.load(example_dir / "camera_matrix.npy"), json.loads((example_dir / "lens.json").read_text())

@@ -218,6 +218,19 @@ def test_write_of_bad_data_writes_nothing(tmp_path, coco, mutate, entry, entry_i
     assert sorted(p.name for p in tmp_path.iterdir()) == ["val.json"], "temporary files were left behind"
 
 
+@pytest.mark.xfail(
+    strict=True, reason="annotation id/image_id types are not checked (a string passes, a list raises TypeError)"
+)
+@pytest.mark.parametrize(("field", "value"), [("id", "x"), ("id", [1]), ("image_id", [7001])], ids=str)
+def test_annotation_ids_must_be_integers(tmp_path, coco, field, value):
+    data = coco()
+    data["annotations"][1][field] = value
+    path = _write(tmp_path / "val.json", data)
+    with pytest.raises(SynLocFormatError) as info:
+        load_annotations(path)
+    _assert_names(info.value, path, "annotations[1]", 9002 if field == "image_id" else value, field)
+
+
 def test_write_of_bad_data_creates_no_file(tmp_path, coco):
     with pytest.raises(SynLocFormatError):
         write_annotations(tmp_path / "new" / "val.json", _bad(coco, _duplicate_image_id))
@@ -262,6 +275,15 @@ def test_check_images_other_size(tmp_path, make_split, coco):
         validate_annotations(load_annotations(ann_file), str(ann_file), image_dir=tmp_path / "val", check_images=True)
     _assert_names(info.value, ann_file, "images[0]", 7001, "width/height")
     assert "64x48" in str(info.value) and "128x96" in str(info.value)
+
+
+@pytest.mark.xfail(strict=True, reason="check_images lets PIL's UnidentifiedImageError through for a corrupt file")
+def test_check_images_unreadable_file(tmp_path, make_split):
+    ann_file = make_split(tmp_path)
+    (tmp_path / "val" / "000001.jpg").write_bytes(b"an interrupted download")
+    with pytest.raises(SynLocFormatError) as info:
+        SynLocDataset(tmp_path, "val").check_images()
+    _assert_names(info.value, ann_file, "images[1]", 7002, "file_name")
 
 
 def test_dataset_checks_images_lazily_or_on_request(tmp_path, make_split):

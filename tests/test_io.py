@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
 
 import numpy as np
 import pytest
@@ -128,3 +130,18 @@ def test_fingerprint_files_without_content_uses_size_and_mtime(tmp_path):
     first = fingerprint_files([a], content=False)
     a.write_bytes(b"longer")
     assert fingerprint_files([a], content=False) != first
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="atomic_write keeps mkstemp's 0600: annotation files, configs and caches become private to their owner",
+)
+def test_atomic_write_gives_the_usual_permissions(tmp_path):
+    umask = os.umask(0)
+    os.umask(umask)
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    target = tmp_path / "atomic.txt"
+    with atomic_write(target) as handle:
+        handle.write("x")
+    assert stat.S_IMODE(target.stat().st_mode) == stat.S_IMODE(plain.stat().st_mode) == 0o666 & ~umask
