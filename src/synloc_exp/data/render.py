@@ -15,44 +15,43 @@ import cv2
 import numpy as np
 
 from synloc_exp.data.arenas import CROWD_COLOURS, LINE_WIDTH, SKIN_TONES, Arena, pitch_lines, texture_hash
-from synloc_exp.geometry import camera_handedness, normalize_pixels, project_to_image
+from synloc_exp.geometry import camera_handedness, project_to_image
 
 SUBPIXEL_BITS = 4  # cv2 fixed-point vertices: 1/16 pixel
 _INF = np.inf
 
 
 def pixel_rays(arena: Arena, width: int, height: int, rows: tuple[int, int] | None = None) -> np.ndarray:
-    """(R, W, 3) unit world directions of the viewing rays of the pixel centres of ``rows`` (default all)."""
+    """(3, R, W) float32 unit world directions of the viewing rays of the pixel centres of ``rows``."""
     row0, row1 = rows or (0, height)
-    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(row0, row1, dtype=np.float64))
-    n = normalize_pixels(np.stack([u.ravel(), v.ravel()], axis=1), width, height)
-    r_img = np.linalg.norm(n, axis=1)
+    nx = (np.arange(width, dtype=np.float64) - (width - 1) / 2) / width
+    ny = (np.arange(row0, row1, dtype=np.float64) - (height - 1) / 2) / width
+    r_img = np.sqrt(nx[None] ** 2 + ny[:, None] ** 2)
     angle = np.minimum(np.polyval(arena.undist_poly, r_img), np.radians(89.0))
-    undistorted = n * (np.tan(angle) / np.maximum(r_img, 1e-12))[:, None]
-    rotation = arena.camera_matrix[:, :3]
-    cam = np.concatenate([undistorted, np.ones((len(n), 1))], axis=1)
+    scale = np.tan(angle) / np.maximum(r_img, 1e-12)
+    x, y = (nx[None] * scale).astype(np.float32), (ny[:, None] * scale).astype(np.float32)
     # A world point C + mu * d has camera z = mu * (R d)_z; it is in front when sign(det R) * z > 0.
-    # R is orthogonal (det -1 in the release's convention), so R^-1 d = R^T d.
-    dirs = camera_handedness(arena.camera_matrix) * (cam @ rotation)
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    return dirs.reshape(row1 - row0, width, 3)
+    # R is orthogonal (det -1 in the release's convention), so R^-1 (x, y, 1) = x R0 + y R1 + R2, of norm
+    # sqrt(x^2 + y^2 + 1).
+    rotation = (camera_handedness(arena.camera_matrix) * arena.camera_matrix[:, :3]).astype(np.float32)
+    norm = np.sqrt(x * x + y * y + 1)
+    return np.stack([(x * rotation[0, k] + y * rotation[1, k] + rotation[2, k]) / norm for k in range(3)])
 
 
 def _plane_hit(origin, dirs, axis: int, value: float):
     """Distance along unit rays to the plane ``coord[axis] = value`` (inf where parallel or behind)."""
-    d = dirs[..., axis]
     with np.errstate(divide="ignore", invalid="ignore"):
-        mu = (value - origin[axis]) / d
-    return np.where(mu > 1e-6, mu, _INF)
+        mu = np.float32(value - origin[axis]) / dirs[axis]
+    return np.where(mu > 1e-6, mu, np.float32(_INF))
 
 
 def _incline_hit(origin, dirs, axis: int, start: float, sign: float, slope: float):
     """Rays against the stand plane ``sign * coord[axis] = start + z / tan(slope)``."""
     k = 1.0 / np.tan(slope)
-    denominator = sign * dirs[..., axis] - k * dirs[..., 2]
+    denominator = np.float32(sign) * dirs[axis] - np.float32(k) * dirs[2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        mu = (start + k * origin[2] - sign * origin[axis]) / denominator
-    return np.where(mu > 1e-6, mu, _INF)
+        mu = np.float32(start + k * origin[2] - sign * origin[axis]) / denominator
+    return np.where(mu > 1e-6, mu, np.float32(_INF))
 
 
 def _box_square_wave(t: np.ndarray, half_window: np.ndarray) -> np.ndarray:
@@ -179,18 +178,19 @@ def render_background(arena: Arena, width: int, height: int) -> np.ndarray:
     Traced in bands of rows with a one-row halo, so the result does not depend on the band size.
     """
     rows = max(1, BAND_PIXELS // width)
-    image = np.empty((height, width, 3), dtype=np.float64)
+    image = np.empty((height, width, 3), dtype=np.float32)
     for row0 in range(0, height, rows):
         row1 = min(height, row0 + rows)
         lo, hi = max(0, row0 - 1), min(height, row1 + 1)
         band = _trace(arena, width, height, lo, hi)
         image[row0:row1] = band[row0 - lo : row0 - lo + row1 - row0]
     look = arena.look
-    noise = np.random.default_rng(look["texture_seed"]).standard_normal((height, width, 1))
+    noise = np.random.default_rng(look["texture_seed"]).standard_normal((height, width, 1), dtype=np.float32)
     image *= 1 + 0.03 * noise
     image *= look["brightness"] * look["tint"][None, None]
-    yy, xx = np.mgrid[0:height, 0:width]
-    radius2 = (((xx - (width - 1) / 2) ** 2 + (yy - (height - 1) / 2) ** 2) / (width / 2) ** 2)[..., None]
+    xx = ((np.arange(width, dtype=np.float32) - (width - 1) / 2) / (width / 2)) ** 2
+    yy = ((np.arange(height, dtype=np.float32) - (height - 1) / 2) / (width / 2)) ** 2
+    radius2 = (yy[:, None] + xx[None])[..., None]
     image *= 1 - look["vignette"] * radius2 / 1.3
     out = np.clip(image, 0, 255).astype(np.uint8)
     return cv2.GaussianBlur(out, (0, 0), sigmaX=0.5 * max(1.0, width / 1920))
@@ -201,7 +201,7 @@ def _trace(arena: Arena, width: int, height: int, row0: int, row1: int) -> np.nd
     look = arena.look
     origin = arena.camera_position
     dirs = pixel_rays(arena, width, height, (row0, row1))
-    shape = dirs.shape[:2]
+    shape = dirs.shape[1:]
     hl, hwid = arena.pitch_length / 2, arena.pitch_width / 2
     s = arena.half_sign
     far_board = hwid + look["board_distance"]
@@ -213,89 +213,95 @@ def _trace(arena: Arena, width: int, height: int, row0: int, row1: int) -> np.nd
     end_back = end_start + top / np.tan(slope)
     board_h = look["board_height"]
     roof_z = top + look["roof_gap"]
-    nothing = np.full(shape, _INF)
+    nothing = np.full(shape, _INF, np.float32)
 
-    def at(mu):
-        return origin + np.where(np.isfinite(mu), mu, 0.0)[..., None] * dirs
+    def coord(mu, axis):
+        # inf distances give inf or nan coordinates, which fail every bound below
+        with np.errstate(invalid="ignore"):
+            return np.float32(origin[axis]) + mu * dirs[axis]
 
     def keep(mu, condition):
-        p = at(mu)
-        return np.where(condition(p[..., 0], p[..., 1], p[..., 2]), mu, _INF)
+        with np.errstate(invalid="ignore"):
+            return np.where(condition(lambda axis: coord(mu, axis)), mu, np.float32(_INF))
 
     mu_ground = _plane_hit(origin, dirs, 2, 0.0)
     # Kinds: 0 ground, 1 far boards, 2 end boards, 3 far stand, 4 end stand, 5 roof, 6 back wall, 7 sky.
     candidates = [
         mu_ground,
-        keep(_plane_hit(origin, dirs, 0, far_board), lambda x, y, z: (z <= board_h) & (np.abs(y) <= end_board)),
+        keep(_plane_hit(origin, dirs, 0, far_board), lambda p: (p(2) <= board_h) & (np.abs(p(1)) <= end_board)),
         keep(
             _plane_hit(origin, dirs, 1, -s * end_board),
-            lambda x, y, z: (z <= board_h) & (x <= far_board) & (x > origin[0] - 30),
+            lambda p: (p(2) <= board_h) & (p(0) <= far_board) & (p(0) > origin[0] - 30),
         ),
         keep(
             _incline_hit(origin, dirs, 0, stand_start, 1.0, slope),
-            lambda x, y, z: (z >= 0) & (z <= top) & (np.abs(y) <= end_back),
+            lambda p: (p(2) >= 0) & (p(2) <= top) & (np.abs(p(1)) <= end_back),
         ),
         keep(
             _incline_hit(origin, dirs, 1, end_start, -s, slope),
-            lambda x, y, z: (z >= 0) & (z <= top) & (x <= stand_back) & (x > origin[0] - 30),
+            lambda p: (p(2) >= 0) & (p(2) <= top) & (p(0) <= stand_back) & (p(0) > origin[0] - 30),
         )
         if look["end_stand"]
         else nothing,
         keep(
             _plane_hit(origin, dirs, 2, roof_z),
-            lambda x, y, z: (x >= stand_start - 4.0) & (x <= stand_back + 1.0) & (np.abs(y) <= end_back),
+            lambda p: (p(0) >= stand_start - 4.0) & (p(0) <= stand_back + 1.0) & (np.abs(p(1)) <= end_back),
         )
         if look["roof"]
         else nothing,
         keep(
             _plane_hit(origin, dirs, 0, stand_back),
-            lambda x, y, z: (z >= top) & (z <= roof_z) & (np.abs(y) <= end_back),
+            lambda p: (p(2) >= top) & (p(2) <= roof_z) & (np.abs(p(1)) <= end_back),
         )
         if look["roof"]
         else nothing,
     ]
-    stack = np.stack(candidates)
-    kind = np.argmin(stack, axis=0)
-    mu = np.take_along_axis(stack, kind[None], 0)[0]
+    kind = np.zeros(shape, np.int64)
+    mu = candidates[0]
+    for k, candidate in enumerate(candidates[1:], start=1):
+        nearer = candidate < mu
+        kind[nearer] = k
+        mu = np.where(nearer, candidate, mu)
     sky_kind = len(candidates)
-    kind = np.where(np.isfinite(mu), kind, sky_kind)
-    point = at(mu)
+    kind[~np.isfinite(mu)] = sky_kind
 
-    image = np.zeros(shape + (3,), dtype=np.float64)
-    # Ground: the Jacobian of the ground map (metres per pixel) drives the anti-aliasing.
+    image = np.zeros(shape + (3,), dtype=np.float32)
+    # Ground: the Jacobian of the ground map (metres per pixel) drives the anti-aliasing. The pitch plane
+    # is hit by every ray below the horizon, occluded or not, so the map is smooth where it is needed.
     ground = kind == 0
-    gp = at(mu_ground)
-    gx, gy = gp[..., 0], gp[..., 1]
-    jac = np.empty(shape + (2, 2))
-    jac[..., 0, 0], jac[..., 1, 0] = np.gradient(gx, axis=1), np.gradient(gy, axis=1)
-    if shape[0] > 1:
-        jac[..., 0, 1], jac[..., 1, 1] = np.gradient(gx, axis=0), np.gradient(gy, axis=0)
-    else:
-        jac[..., 0, 1], jac[..., 1, 1] = jac[..., 0, 0], jac[..., 1, 0]
+    horizon = np.minimum(mu_ground, np.float32(1e4))  # finite coordinates for the gradients at the horizon
+    gx, gy = coord(horizon, 0), coord(horizon, 1)
     if ground.any():
-        colour = _ground_colour(arena, gx[ground], gy[ground], jac[ground])
+        jac = np.empty((int(ground.sum()), 2, 2), np.float32)
+        jac[:, 0, 0], jac[:, 1, 0] = np.gradient(gx, axis=1)[ground], np.gradient(gy, axis=1)[ground]
+        if shape[0] > 1:
+            jac[:, 0, 1], jac[:, 1, 1] = np.gradient(gx, axis=0)[ground], np.gradient(gy, axis=0)[ground]
+        else:
+            jac[:, 0, 1], jac[:, 1, 1] = jac[:, 0, 0], jac[:, 1, 0]
+        x, y = gx[ground], gy[ground]
+        colour = _ground_colour(arena, x, y, jac)
         if look["shadow"]:
             a = look["shadow_direction"]
-            side = np.cos(a) * gx[ground] + np.sin(a) * gy[ground] - look["shadow_offset"]
+            side = np.cos(a) * x + np.sin(a) * y - look["shadow_offset"]
             colour *= (1 - (1 - look["shadow_strength"]) * np.clip(side + 0.5, 0, 1))[:, None]
         image[ground] = colour
     for k, along_axis in ((1, 1), (2, 0)):
         mask = kind == k
         if mask.any():
-            image[mask] = _board_colour(arena, point[mask][:, along_axis], point[mask][:, 2])
+            image[mask] = _board_colour(arena, coord(mu, along_axis)[mask], coord(mu, 2)[mask])
     for k, along_axis, sign in ((3, 1, 1.0), (4, 0, -s)):
         mask = kind == k
         if mask.any():
-            up = point[mask][:, 2] / np.sin(slope)
-            colour = _crowd_colour(arena, point[mask][:, along_axis] * sign, up)
+            up = coord(mu, 2)[mask] / np.sin(slope)
+            colour = _crowd_colour(arena, coord(mu, along_axis)[mask] * sign, up)
             image[mask] = colour * (0.7 if look["roof"] else 1.0)
     image[kind == 5] = look["seat_colour"] * 0.35 + 40
     image[kind == 6] = 35.0
     sky = kind == sky_kind
     if sky.any():
-        d = dirs[sky]
-        elevation = np.arcsin(np.clip(d[:, 2], -1, 1))
-        azimuth = np.arctan2(d[:, 1], d[:, 0])
+        dx, dy, dz = (d[sky] for d in dirs)
+        elevation = np.arcsin(np.clip(dz, -1, 1))
+        azimuth = np.arctan2(dy, dx)
         heights = look["skyline_heights"]
         bins = ((azimuth + np.pi) / (2 * np.pi) * len(heights) * 6).astype(np.int64) % len(heights)
         t = np.clip(elevation / np.radians(35.0), 0, 1)[:, None]

@@ -487,6 +487,20 @@ def image_record(index: int, arena: Arena, width: int, height: int) -> dict[str,
     }
 
 
+def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
+    """(H, W, 3) uint8 RGB -> JPEG bytes (libjpeg is deterministic: same pixels, same bytes)."""
+    ok, encoded = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise RuntimeError(f"JPEG encoding failed for a {image.shape} frame")
+    return encoded.tobytes()
+
+
+def default_camera(seed: int = 0, index: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(camera_matrix (3, 4), dist_poly, undist_poly) of a synthetic arena, for code that needs any real camera."""
+    arena = make_arena(seed, index)
+    return arena.camera_matrix, arena.dist_poly, arena.undist_poly
+
+
 _WORKER: dict[str, Any] = {}
 
 
@@ -508,14 +522,10 @@ def _make_frame(task: tuple[int, int]) -> tuple[dict, list[dict]]:
     arena: Arena = state["arenas"][which]
     width, height, settings = state["width"], state["height"], state["settings"]
     image, annotations = render_frame(arena, width, height, rng, settings)
-    ok, encoded = cv2.imencode(
-        ".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, settings.jpeg_quality]
-    )
-    if not ok:
-        raise RuntimeError(f"JPEG encoding failed for frame {index} of split {state['split']}")
+    encoded = encode_jpeg(image, settings.jpeg_quality)
     record = image_record(index, arena, width, height)
     with atomic_write(Path(state["image_dir"]) / record["file_name"], "wb") as handle:
-        handle.write(encoded.tobytes())
+        handle.write(encoded)
     return record, annotations
 
 
