@@ -32,8 +32,8 @@ def draw_ground_truth(image: np.ndarray, annotations: Sequence[Mapping[str, Any]
         points = np.asarray(flatten_keypoints(ann["keypoints"]), dtype=np.float64).reshape(-1, 3)
         pelvis, ground = (tuple(int(round(c)) for c in p[:2]) for p in points[:2])
         cv2.line(out, pelvis, ground, (255, 255, 255), line, cv2.LINE_AA)
-        cv2.circle(out, pelvis, 2 * scale, PELVIS_COLOUR, -1, cv2.LINE_AA)
-        cv2.circle(out, ground, 2 * scale, GROUND_COLOUR, -1, cv2.LINE_AA)
+        cv2.circle(out, pelvis, scale, PELVIS_COLOUR, -1, cv2.LINE_AA)
+        cv2.circle(out, ground, scale, GROUND_COLOUR, -1, cv2.LINE_AA)
     return out
 
 
@@ -48,7 +48,7 @@ def montage(dataset_or_frames, n: int = 4, columns: int = 2, width: float = 16.0
 
     ``dataset_or_frames`` is a ``SynLocDataset`` or a sequence of dicts with ``image`` and ``annotations``
     (and optionally ``file_name``). With ``zoom``, each frame is followed by a 3x crop around the smallest
-    (farthest) person, where the far-field difficulty lives.
+    (farthest) person, where the far-field difficulty lives. Boxes in yellow, pelvis red, ground point blue.
     """
     import matplotlib
 
@@ -62,7 +62,7 @@ def montage(dataset_or_frames, n: int = 4, columns: int = 2, width: float = 16.0
         title = f"{frame.get('file_name', '')}: {len(frame['annotations'])} people"
         panels.append((drawn, title))
         if zoom and frame["annotations"]:
-            panels.append((_zoom_on_smallest(drawn, frame["annotations"]), "far field (3x)"))
+            panels.append((_zoom_on_smallest(frame["image"], frame["annotations"]), "far field (3x)"))
     columns = max(1, min(columns * (2 if zoom else 1), len(panels)))
     rows = max(1, -(-len(panels) // columns))
     aspect = frames[0]["image"].shape[0] / frames[0]["image"].shape[1] if frames else 9 / 16
@@ -77,6 +77,7 @@ def montage(dataset_or_frames, n: int = 4, columns: int = 2, width: float = 16.0
 
 
 def _zoom_on_smallest(image: np.ndarray, annotations: Sequence[Mapping[str, Any]], factor: int = 3) -> np.ndarray:
+    """A ``factor``x crop around the person with the smallest box, ground truth drawn after the zoom."""
     height, width = image.shape[:2]
     smallest = min(annotations, key=lambda a: a["bbox"][3])
     x, y, w, h = smallest["bbox"]
@@ -84,4 +85,15 @@ def _zoom_on_smallest(image: np.ndarray, annotations: Sequence[Mapping[str, Any]
     x0 = int(np.clip(x + w / 2 - crop_w / 2, 0, width - crop_w))
     y0 = int(np.clip(y + h / 2 - crop_h / 2, 0, height - crop_h))
     crop = image[y0 : y0 + crop_h, x0 : x0 + crop_w]
-    return cv2.resize(crop, (crop_w * factor, crop_h * factor), interpolation=cv2.INTER_NEAREST)
+    zoomed = cv2.resize(crop, (crop_w * factor, crop_h * factor), interpolation=cv2.INTER_NEAREST)
+    # Pixel centres map as u' = factor * (u - x0) + (factor - 1) / 2; box edges as x' = factor * (x - x0).
+    shifted = []
+    for ann in annotations:
+        bx, by, bw, bh = ann["bbox"]
+        moved = {"bbox": [factor * (bx - x0), factor * (by - y0), factor * bw, factor * bh]}
+        if "keypoints" in ann:
+            points = np.asarray(flatten_keypoints(ann["keypoints"]), dtype=np.float64).reshape(-1, 3)
+            points[:, :2] = factor * (points[:, :2] - [x0, y0]) + (factor - 1) / 2
+            moved["keypoints"] = points.ravel().tolist()
+        shifted.append(moved)
+    return draw_ground_truth(zoomed, shifted)
