@@ -64,10 +64,21 @@ def random_camera(rng: np.random.Generator, handedness: int):
     return look_at_camera(position, target, rng.uniform(-0.15, 0.15), handedness), target
 
 
+# The helpers below compute handedness, depth and centre themselves, not with the functions under test.
+
+
+def _sign_det(camera) -> float:
+    return float(np.sign(np.linalg.det(np.asarray(camera)[:, :3])))
+
+
+def _centre(camera) -> np.ndarray:
+    return -np.linalg.solve(camera[:, :3], camera[:, 3])
+
+
 def points_in_view(camera, points, max_angle: float = 0.55) -> np.ndarray:
     """The points in front of the camera and within ``max_angle`` rad of its optical axis."""
     cam = points @ camera[:, :3].T + camera[:, 3]
-    depth = camera_depth(camera, points)
+    depth = _sign_det(camera) * cam[:, 2]
     angle = np.arccos(np.clip(depth / np.linalg.norm(cam, axis=1), -1, 1))
     return points[(depth > 0) & (angle < max_angle)]
 
@@ -111,6 +122,15 @@ def test_shapes_are_checked():
         ray_cast_to_ground(camera, np.zeros(9), np.zeros((2, 3)), W, H)
     four = np.vstack([camera, [0, 0, 0, 1]])
     np.testing.assert_array_equal(camera_from_lens(four, EXAMPLE_LENS)[0], camera)
+
+
+@pytest.mark.parametrize("handedness", [-1, 1])
+def test_camera_position_and_depth(handedness):
+    camera = look_at_camera([3.0, -55.0, 12.0], [1.0, 5.0, 0.0], roll=0.1, handedness=handedness)
+    np.testing.assert_allclose(camera_position(camera), [3.0, -55.0, 12.0], atol=1e-12)
+    ahead, behind = [[1.0, 5.0, 0.0]], [[5.0, -115.0, 24.0]]
+    assert camera_depth(camera, ahead)[0] == pytest.approx(np.linalg.norm([-2.0, 60.0, -12.0]))
+    assert camera_depth(camera, behind)[0] < 0
 
 
 def test_camera_from_lens_names_missing_fields():
@@ -239,7 +259,7 @@ def test_example_ground_round_trip(example_dir):
 
 def test_example_sky_pixel_is_flagged(example_dir):
     (matrix, dist, undist), pelvis, _ = _example(example_dir)
-    centre = camera_position(matrix)
+    centre = _centre(matrix)
     # A point 2 m above the camera, 100 m towards the players: seen just above the horizon.
     towards = pelvis.mean(0) - centre
     towards[2] = 0
@@ -257,7 +277,7 @@ def test_example_sky_pixel_is_flagged(example_dir):
 def test_rays_above_the_horizon_are_flagged(handedness):
     camera = look_at_camera([0.0, -60.0, 15.0], [0.0, 0.0, 0.0], handedness=handedness)
     dist, undist = f_theta(0.6)
-    centre = camera_position(camera)
+    centre = _centre(camera)
     forward = np.array([0.0, 1.0, 0.0])
     below = [centre + d * forward + [x, 0, -centre[2]] for d in (30, 60, 90) for x in (-10, 0, 10)]
     above = [centre + d * forward + [x, 0, dz] for d in (30, 60, 90) for x in (-10, 0, 10) for dz in (1, 5)]
@@ -325,8 +345,8 @@ ground_offsets = st.lists(st.tuples(st.floats(-30, 30), st.floats(-30, 30)), min
 
 def _ground_points(camera, offsets):
     """Ground points around the spot 40 m ahead of the camera, kept where they are well inside the view."""
-    forward = camera_handedness(camera) * camera[2, :3] * [1, 1, 0]
-    base = camera_position(camera) * [1, 1, 0] + 40 * forward / np.linalg.norm(forward)
+    forward = _sign_det(camera) * camera[2, :3] * [1, 1, 0]
+    base = _centre(camera) * [1, 1, 0] + 40 * forward / np.linalg.norm(forward)
     return points_in_view(camera, base + np.array([[dx, dy, 0.0] for dx, dy in offsets]))
 
 
@@ -351,7 +371,7 @@ def test_property_round_trip_with_fitted_lens(camera, offsets, scale):
     xy, valid = ray_cast_to_ground(matrix, undist, project_to_image(matrix, dist, ground, W, H), W, H)
     assert valid.all()
     # The two fitted polynomials are inverse to ~1e-4 rad; the error grows with distance.
-    distance = np.linalg.norm(ground - camera_position(matrix), axis=1)
+    distance = np.linalg.norm(ground - _centre(matrix), axis=1)
     assert (np.linalg.norm(xy - ground[:, :2], axis=1) <= 1e-3 * distance).all()
 
 
