@@ -510,6 +510,17 @@ def rasterize(
     pix = pix.reshape(-1, 2, 2)
     polygons = capsule_polygons(pix[:, 0], pix[:, 1], radius_px[:, 0], radius_px[:, 1])
     fixed = np.round(polygons * (1 << SUBPIXEL_BITS)).astype(np.int32)
+    # A lit stripe on the side facing the sky (image up-left) gives the capsules volume where they are
+    # wide enough to show it.
+    lit = radius_px.min(axis=1) >= 1.5
+    toward = np.array([-0.35, -0.6])
+    highlights = capsule_polygons(
+        pix[:, 0] + toward * radius_px[:, :1],
+        pix[:, 1] + toward * radius_px[:, 1:],
+        0.5 * radius_px[:, 0],
+        0.5 * radius_px[:, 1],
+    )
+    highlights = np.round(highlights * (1 << SUBPIXEL_BITS)).astype(np.int32)
     capsule_depth = depth.reshape(-1, 2).mean(1)
     starts = np.concatenate([[0], np.cumsum(sizes)])
     object_depth = np.array([capsule_depth[starts[i] : starts[i + 1]].max() for i in range(count)])
@@ -529,6 +540,9 @@ def rasterize(
         for c in order:
             colour = tuple(float(v) for v in d.colours[c - first])
             cv2.fillConvexPoly(canvas, fixed[c], colour, lineType=cv2.LINE_AA, shift=SUBPIXEL_BITS)
+            if lit[c]:
+                bright = tuple(min(255.0, 1.15 * v + 10) for v in colour)
+                cv2.fillConvexPoly(canvas, highlights[c], bright, lineType=cv2.LINE_AA, shift=SUBPIXEL_BITS)
             cv2.fillConvexPoly(labels, fixed[c], d.label, lineType=cv2.LINE_8, shift=SUBPIXEL_BITS)
         # Its own footprint, alone, for the visible share (unclipped by the other objects).
         gx0, gy0 = lo[first:last].min(0)
