@@ -150,9 +150,6 @@ def test_scene_missing_a_file(example_dir, tmp_path):
     assert not (tmp_path / "out" / "annotations" / "val.json").exists()
 
 
-@pytest.mark.xfail(
-    strict=True, reason="overwrite=True deletes the frames first and keeps the old annotation file if conversion fails"
-)
 def test_failed_overwrite_leaves_no_annotation_file_without_its_frames(example_dir, tmp_path):
     ann_file = convert_scenes([example_dir, example_dir], tmp_path / "out", "val")
     broken = _linked_scene(example_dir, tmp_path / "broken")

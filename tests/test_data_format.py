@@ -218,9 +218,6 @@ def test_write_of_bad_data_writes_nothing(tmp_path, coco, mutate, entry, entry_i
     assert sorted(p.name for p in tmp_path.iterdir()) == ["val.json"], "temporary files were left behind"
 
 
-@pytest.mark.xfail(
-    strict=True, reason="annotation id/image_id types are not checked (a string passes, a list raises TypeError)"
-)
 @pytest.mark.parametrize(("field", "value"), [("id", "x"), ("id", [1]), ("image_id", [7001])], ids=str)
 def test_annotation_ids_must_be_integers(tmp_path, coco, field, value):
     data = coco()
@@ -277,7 +274,6 @@ def test_check_images_other_size(tmp_path, make_split, coco):
     assert "64x48" in str(info.value) and "128x96" in str(info.value)
 
 
-@pytest.mark.xfail(strict=True, reason="check_images lets PIL's UnidentifiedImageError through for a corrupt file")
 def test_check_images_unreadable_file(tmp_path, make_split):
     ann_file = make_split(tmp_path)
     (tmp_path / "val" / "000001.jpg").write_bytes(b"an interrupted download")

@@ -132,10 +132,6 @@ def test_fingerprint_files_without_content_uses_size_and_mtime(tmp_path):
     assert fingerprint_files([a], content=False) != first
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="atomic_write keeps mkstemp's 0600: annotation files, configs and caches become private to their owner",
-)
 def test_atomic_write_gives_the_usual_permissions(tmp_path):
     umask = os.umask(0)
     os.umask(umask)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -58,14 +59,29 @@ def save_resolved_config(cfg: DictConfig, output_dir: Path) -> Path:
     return path
 
 
+def seed_all(seed: int) -> None:
+    """Seed Python, numpy and torch, and tell Lightning (data-loader workers derive their seeds from it).
+
+    Lightning's own ``seed_everything`` would import all of Lightning in tasks that never train.
+    """
+    import random
+
+    import numpy as np
+    import torch
+
+    os.environ["PL_GLOBAL_SEED"] = str(seed)
+    os.environ["PL_SEED_WORKERS"] = "1"
+    random.seed(seed)
+    np.random.seed(seed % 2**32)  # noqa: NPY002 - seeds the legacy global state third-party code uses
+    torch.manual_seed(seed)
+
+
 def run_task(cfg: DictConfig, tracker=None) -> dict[str, float]:
     """Seed, open the run, call ``cfg.task.fn``, log its metrics; FAILED with the error on exception."""
-    from lightning.pytorch import seed_everything
-
     fn = resolve_task(cfg.task.fn)
     output_dir = Path(cfg.paths.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
-    seed_everything(cfg.seed, workers=True, verbose=False)
+    seed_all(cfg.seed)
     tracker = tracker or open_tracker(cfg)
     try:
         tracker.log_params(flatten(cfg))

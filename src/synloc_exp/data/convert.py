@@ -137,6 +137,8 @@ def convert_scenes(
         raise FileExistsError(f"{ann_file} exists; pass overwrite=true to replace split {split!r}")
     image_folder = out_root / split
     if image_folder.exists() and overwrite:
+        # The old annotation file goes first: it must never list frames that are gone.
+        ann_file.unlink(missing_ok=True)
         shutil.rmtree(image_folder)
     image_folder.mkdir(parents=True, exist_ok=True)
     images, annotations, sources = [], [], set()

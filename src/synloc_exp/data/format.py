@@ -85,6 +85,9 @@ def _check_annotation(ann: Mapping, images: Mapping[int, Mapping], source: str, 
     for field in ("id", "image_id", "category_id", "bbox", "keypoints", "position_on_pitch"):
         if field not in ann:
             raise _fail(source, where, field, "present")
+    for field in ("id", "image_id", "category_id"):
+        if not isinstance(ann[field], int) or isinstance(ann[field], bool):
+            raise _fail(source, where, field, "an integer", ann[field])
     if ann["image_id"] not in images:
         raise _fail(source, where, "image_id", "the id of an image in images[]", ann["image_id"])
     if ann["category_id"] != 1:
@@ -180,7 +183,10 @@ def check_image_file(path: Path, image: Mapping, source: str, index: int) -> Non
     where = f"images[{index}] (id {image['id']})"
     if not path.is_file():
         raise _fail(source, where, "file_name", f"an existing image file at {path}", image["file_name"])
-    size = image_size(path)
+    try:
+        size = image_size(path)
+    except OSError as err:
+        raise _fail(source, where, "file_name", f"a readable image at {path} ({err})", image["file_name"]) from err
     if size != (image["width"], image["height"]):
         raise _fail(
             source,
