@@ -149,7 +149,7 @@ def test_arena_is_independent_of_the_number_of_arenas():
 
 
 def test_generation_is_deterministic_and_refuses_to_overwrite(tmp_path):
-    kwargs = {"num_images": 3, "width": 320, "height": 180, "seed": 7, "progress": False}
+    kwargs = {"num_images": 16, "width": 160, "height": 90, "seed": 7, "progress": False}
     generate(tmp_path / "a", "val", workers=1, **kwargs)
     generate(tmp_path / "b", "val", workers=2, **kwargs)
     first = _digest(tmp_path / "a")

@@ -70,6 +70,7 @@ DEFAULT_ARENA_SPLITS = {
 # Keys of the `data` config node that do not change the generated files.
 NON_GENERATION_KEYS = ("name", "root", "splits", "workers")
 MANIFEST = "synthetic.json"
+FRAMES_PER_PROCESS = 8
 
 PLAYER, GOALKEEPER, REFEREE, BYSTANDER = "Player", "Goalkeeper", "Referee", "Bystander"
 KIT_COLOURS = np.array(
@@ -581,7 +582,9 @@ def generate(
     tasks = sorted(zip(range(num_images), which.tolist(), strict=True), key=lambda t: (t[1], t[0]))
     bar = tqdm(total=num_images, desc=f"synthetic {split}", unit="frame", disable=not progress)
     results: list[tuple[dict, list[dict]]] = []
-    if workers <= 1 or num_images <= 1:
+    # A worker process costs seconds to start and to trace its arenas: only worth it for a few frames each.
+    processes = min(int(workers), num_images // FRAMES_PER_PROCESS)
+    if processes <= 1:
         saved = dict(_WORKER)
         _init_worker(state)
         try:
@@ -593,8 +596,8 @@ def generate(
             _WORKER.update(saved)
     else:
         context = multiprocessing.get_context("spawn")
-        chunk = max(1, num_images // (4 * workers))
-        with context.Pool(min(workers, num_images), initializer=_init_pool_worker, initargs=(state,)) as pool:
+        chunk = max(1, num_images // (4 * processes))
+        with context.Pool(processes, initializer=_init_pool_worker, initargs=(state,)) as pool:
             for result in pool.imap(_make_frame, tasks, chunksize=chunk):
                 results.append(result)
                 bar.update()
