@@ -59,7 +59,7 @@ from synloc_exp.io import atomic_write, config_hash, read_json, write_json
 
 log = logging.getLogger(__name__)
 
-GENERATOR_VERSION = 1  # part of the dataset key: bump when the rendering changes
+GENERATOR_VERSION = 2  # part of the dataset key: bump when the rendering changes
 SPLITS = ("train", "val", "test", "challenge")
 DEFAULT_ARENA_SPLITS = {
     "train": list(range(0, 11)),
