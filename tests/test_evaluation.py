@@ -308,3 +308,35 @@ def test_export_submission_writes_the_codabench_zip(tmp_path):
             [detection(1, (1.0, 1.2), 0.4)], tmp_path / "bad.zip", score_threshold=0.5, position_from_keypoint_index=1
         )
     assert not (tmp_path / "bad.zip").exists()
+
+
+def test_box_area_ranges_scale_with_the_frame_size():
+    """At 960 px an athlete of 200 px^2 is COCO-small; with the 4K-equivalent ranges it is medium."""
+    from synloc_exp.evaluation import evaluate_boxes
+
+    image = {
+        "id": 1,
+        "file_name": "a.jpg",
+        "width": 960,
+        "height": 540,
+        "camera_matrix": [[1, 0, 0, 0]] * 3,
+        "dist_poly": [0.0] * 9,
+        "undist_poly": [0.0] * 9,
+    }
+    ann = {
+        "id": 1,
+        "image_id": 1,
+        "category_id": 1,
+        "bbox": [100, 100, 10, 20],
+        "area": 200,
+        "iscrowd": 0,
+        "keypoints": [0] * 6,
+        "position_on_pitch": [0, 0],
+    }
+    gt = {"images": [image], "annotations": [ann], "categories": [{"id": 1, "name": "person"}]}
+    results = [{"image_id": 1, "category_id": 1, "bbox": [100, 100, 10, 20], "score": 0.9}]
+    absolute = evaluate_boxes(gt, results)
+    scaled = evaluate_boxes(gt, results, area_scale=(960 / 3840) ** 2)
+    assert absolute["APs"] == 1.0 and absolute["APm"] == -1.0
+    assert scaled["APs"] == -1.0 and scaled["APm"] == 1.0
+    assert scaled["AP"] == absolute["AP"] == 1.0

@@ -11,3 +11,6 @@ consistency_splits: [test]
 # Submission zips (results.json + metadata.json) for these splits.
 submit_splits: [test, challenge]
 qualitative_frames: 2
+# Box AP_S/M/L use COCO's area ranges scaled by (width / this)^2, so small/medium/large keep the paper's 4K
+# meaning on smaller frames (at 960 px every athlete is COCO-small otherwise); null: COCO's absolute ranges.
+box_area_reference_width: 3840

@@ -175,7 +175,7 @@ def detect_stage(
         localizer = build_localizer(cfg, detector["checkpoint"] if detector else None)
         detections = localizer.run_detection(open_split(cfg, split, root))
         out = write_json(folder / f"detections_{split}.json", detections)
-        return {"detections": out}, localizer.stats.summary()
+        return {"detections": out}, localizer.stats.detection_summary()
 
     return cache.get_or_build("detect", detect_spec(cfg, split, fingerprint, detector), build)
 
@@ -187,7 +187,7 @@ def localize_stage(
         localizer = build_localizer(cfg, None, pose["checkpoint"] if pose else None)
         results = localizer.run_localization(open_split(cfg, split, root), read_json(detections["detections"]))
         out = write_json(folder / f"predictions_{split}.json", results)
-        return {"predictions": out}, localizer.stats.summary()
+        return {"predictions": out}, localizer.stats.localization_summary()
 
     return cache.get_or_build("localize", localize_spec(cfg, split, fingerprint, detections, pose), build)
 
@@ -233,7 +233,7 @@ def evaluate_splits(cfg: DictConfig, root: Path, predictions: Mapping[str, Path]
             stats = evaluate_locsim(gt, results, tau=tau, score_threshold=threshold)
             metrics.update({f"{split}/{k}{suffix}": float(stats[k]) for k in LOCSIM_REPORTED if k in stats})
         if cfg.tiling.strategy != "gt":
-            boxes = evaluate_boxes(gt, results)
+            boxes = evaluate_boxes(gt, results, area_scale=box_area_scale(cfg, gt))
             metrics.update(
                 {f"{split}/{BOX_METRIC_NAMES[k]}": float(v) for k, v in boxes.items() if k in BOX_METRIC_NAMES}
             )
@@ -242,6 +242,15 @@ def evaluate_splits(cfg: DictConfig, root: Path, predictions: Mapping[str, Path]
             metrics.update({f"{split}/gc_{k}": float(v) for k, v in consistency[split].metrics.items()})
     write_json(out_dir / "metrics.json", metrics, indent=1)
     return {"metrics": metrics, "threshold": threshold, "consistency": consistency}
+
+
+def box_area_scale(cfg: DictConfig, gt_path: Path) -> float:
+    """COCO's S/M/L ranges scaled to the frame width relative to ``task.box_area_reference_width``."""
+    reference = cfg.task.get("box_area_reference_width")
+    if not reference:
+        return 1.0
+    images = read_json(gt_path)["images"]
+    return (images[0]["width"] / reference) ** 2 if images else 1.0
 
 
 def run(cfg: DictConfig, tracker) -> dict[str, float]:

@@ -57,7 +57,10 @@ class TilingSettings:
 
 @dataclass
 class LocalizerStats:
+    """Counters of the two passes: detection (tiling, detector, merging) and localization (pose, rays)."""
+
     frames: int = 0
+    localized_frames: int = 0
     windows: int = 0
     window_area: float = 0.0
     baat_iterations: int = 0
@@ -66,22 +69,36 @@ class LocalizerStats:
     dropped_rays: int = 0
     seconds: dict[str, float] = field(default_factory=lambda: defaultdict(float))
 
-    def summary(self) -> dict[str, float]:
+    def detection_summary(self) -> dict[str, float]:
         frames = max(self.frames, 1)
         out = {
             "frames": float(self.frames),
             "windows_per_frame": self.windows / frames,
             "window_mean_area_px": self.window_area / max(self.windows, 1),
             "detections_per_frame": self.detections / frames,
-            "dropped_rays": float(self.dropped_rays),
+            "seconds": self.seconds["detect_decode"] + self.seconds["detect"],
         }
         if self.baat_iterations:
             out["baat_iterations_per_frame"] = self.baat_iterations / frames
             out["baat_ms_per_frame"] = 1000 * self.baat_seconds / frames
-        total = sum(self.seconds.values())
-        out.update({f"seconds_{k}": v for k, v in self.seconds.items()})
-        out["frames_per_second"] = self.frames / total if total else 0.0
+        out["frames_per_second"] = self.frames / out["seconds"] if out["seconds"] else 0.0
         return out
+
+    def localization_summary(self) -> dict[str, float]:
+        seconds = self.seconds["localize_decode"] + self.seconds["pose"] + self.seconds["raycast"]
+        return {
+            "frames": float(self.localized_frames),
+            "dropped_rays": float(self.dropped_rays),
+            "seconds_pose": self.seconds["pose"],
+            "seconds": seconds,
+            "frames_per_second": self.localized_frames / seconds if seconds else 0.0,
+        }
+
+    def summary(self) -> dict[str, float]:
+        return {
+            **{f"detect_{k}": v for k, v in self.detection_summary().items()},
+            **{f"localize_{k}": v for k, v in self.localization_summary().items()},
+        }
 
 
 class _Frames(Dataset):
@@ -132,6 +149,8 @@ class Localizer:
         pose=None,
         detector_input_size: int = 320,
         detector_batch_size: int = 16,
+        detector_nms_iou: float = 0.65,
+        detector_max_detections: int = 300,
         pose_batch_size: int = 64,
         position: str = "keypoint",
         score_mode: str = "detection",
@@ -149,6 +168,8 @@ class Localizer:
         self.pose = pose.eval().to(device) if pose is not None else None
         self.detector_input_size = detector_input_size
         self.detector_batch_size = detector_batch_size
+        self.detector_nms_iou = detector_nms_iou
+        self.detector_max_detections = detector_max_detections
         self.pose_batch_size = pose_batch_size
         self.position = position
         self.score_mode = score_mode
@@ -168,6 +189,8 @@ class Localizer:
             self.detector_input_size,
             score_threshold=score_threshold,
             batch_size=self.detector_batch_size,
+            iou_threshold=self.detector_nms_iou,
+            max_detections=self.detector_max_detections,
             device=self.device,
         )
 
@@ -306,7 +329,7 @@ class Localizer:
             for frames in tqdm(
                 self._loader(dataset, indices), desc=f"detect ({self.tiling.strategy})", disable=not self.progress
             ):
-                clock = self._timed("decode", clock)
+                clock = self._timed("detect_decode", clock)
                 for frame, (boxes, scores) in zip(frames, self.detect_frames(frames), strict=True):
                     out.append({"image_id": int(frame["image_id"]), "boxes": boxes.tolist(), "scores": scores.tolist()})
                     self.stats.detections += len(boxes)
@@ -323,7 +346,7 @@ class Localizer:
             for frames in tqdm(
                 self._loader(dataset, indices), desc=f"localize ({self.position})", disable=not self.progress
             ):
-                clock = self._timed("decode", clock)
+                clock = self._timed("localize_decode", clock)
                 found = [by_image.get(int(f["image_id"]), {"boxes": [], "scores": []}) for f in frames]
                 boxes = [np.asarray(d["boxes"], dtype=np.float64).reshape(-1, 4) for d in found]
                 scores = [np.asarray(d["scores"], dtype=np.float64) for d in found]
@@ -331,6 +354,7 @@ class Localizer:
                 clock = self._timed("pose", clock)
                 for frame, b, s, (kps, conf) in zip(frames, boxes, scores, keypoints, strict=True):
                     results.extend(self.frame_results(frame, b, s, np.asarray(kps), np.asarray(conf)))
+                self.stats.localized_frames += len(frames)
                 clock = self._timed("raycast", clock)
         return results
 

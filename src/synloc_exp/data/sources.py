@@ -20,7 +20,11 @@ def data_root(cfg: DictConfig, splits=None) -> Path:
     if data.name == "synthetic":
         from synloc_exp.data.synthetic import ensure_dataset
 
-        return Path(ensure_dataset(OmegaConf.to_container(data, resolve=True), cfg.paths.data_dir))
+        return Path(
+            ensure_dataset(
+                OmegaConf.to_container(data, resolve=True), cfg.paths.data_dir, splits=list(splits or data.splits)
+            )
+        )
     root = Path(data.root)
     check_layout(root, list(splits or data.splits), images_root=data.get("images_root"))
     return root

@@ -162,11 +162,13 @@ def evaluate_locsim_pycocotools(
     return stats
 
 
-def evaluate_boxes(gt, results) -> dict[str, float]:
+def evaluate_boxes(gt, results, area_scale: float = 1.0) -> dict[str, float]:
     """The twelve COCO box statistics (pycocotools), keys :data:`BOX_KEYS`, as fractions.
 
     ``gt``: path or loaded dict (ground-truth ``area`` is the release's segmentation area); ``results``:
-    path or list of ``{image_id, category_id, bbox, score}``.
+    path or list of ``{image_id, category_id, bbox, score}``. ``area_scale`` multiplies COCO's S/M/L area
+    ranges: ``(width / 3840) ** 2`` keeps the paper's 4K meaning of small, medium and large on frames of
+    another size (at 960 px every athlete is COCO-small otherwise). Only AP/AR_S/M/L depend on it.
     """
     gt_data, gt_source = load_gt(gt)
     items, source = load_results(results)
@@ -182,6 +184,8 @@ def evaluate_boxes(gt, results) -> dict[str, float]:
     coco_gt = _gt_coco(gt_data)
     coco_dt = _dt_coco(coco_gt, items)
     ev = COCOeval(coco_gt, coco_dt, "bbox")
+    if area_scale != 1.0:
+        ev.params.areaRng = [[lo * area_scale, hi * area_scale] for lo, hi in ev.params.areaRng]
     with _quiet():
         ev.evaluate()
         ev.accumulate()
