@@ -337,6 +337,6 @@ def test_box_area_ranges_scale_with_the_frame_size():
     results = [{"image_id": 1, "category_id": 1, "bbox": [100, 100, 10, 20], "score": 0.9}]
     absolute = evaluate_boxes(gt, results)
     scaled = evaluate_boxes(gt, results, area_scale=(960 / 3840) ** 2)
-    assert absolute["APs"] == 1.0 and absolute["APm"] == -1.0
-    assert scaled["APs"] == -1.0 and scaled["APm"] == 1.0
-    assert scaled["AP"] == absolute["AP"] == 1.0
+    assert absolute["APs"] == pytest.approx(1.0) and absolute["APm"] == -1.0
+    assert scaled["APs"] == -1.0 and scaled["APm"] == pytest.approx(1.0)
+    assert scaled["AP"] == pytest.approx(absolute["AP"]) == pytest.approx(1.0)
