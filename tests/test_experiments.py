@@ -104,3 +104,41 @@ def test_sweeps_compose_from_another_working_directory(sweep, tmp_path, monkeypa
     assert cfg.hydra.mode.name == "MULTIRUN"
     assert "+experiment" in cfg.hydra.sweeper.params
     assert Path(cfg.hydra.searchpath[0].removeprefix("file://")) == project_root()
+
+
+def test_the_ablation_shares_two_detectors_and_one_pose_model():
+    """Stage keys: C, B2, A2 share the full-image detector; B1, A1, bbox_bottom the SAHI-crop one; all one pose."""
+    from synloc_exp.experiment import detector_spec, needs_detector, needs_pose, pose_spec
+    from synloc_exp.stages import stage_key
+
+    fingerprints = {"train": "t", "val": "v"}
+    detectors, poses = {}, set()
+    for name in PAPER_ARMS:
+        cfg = compose([f"+experiment={name}"])
+        if needs_detector(cfg):
+            detectors[name] = stage_key(detector_spec(cfg, fingerprints))
+        if needs_pose(cfg):
+            poses.add(stage_key(pose_spec(cfg, fingerprints)))
+    assert detectors["C"] == detectors["B2"] == detectors["A2"]
+    assert detectors["B1"] == detectors["A1"] == detectors["bbox_bottom"]
+    assert detectors["C"] != detectors["A1"]
+    assert "GT" not in detectors and len(poses) == 1
+
+
+def test_throughput_settings_do_not_retrain():
+    from synloc_exp.experiment import detector_spec, pose_spec
+
+    fingerprints = {"train": "t", "val": "v"}
+    base = compose(["+experiment=A1"])
+    tuned = compose(
+        [
+            "+experiment=A1",
+            "detector.data.num_workers=7",
+            "pose.data.val_batch_size=3",
+            "pipeline.num_workers=5",
+            "detector.inference.max_detections=50",
+        ]
+    )
+    assert detector_spec(base, fingerprints) == detector_spec(tuned, fingerprints)
+    assert pose_spec(base, fingerprints) == pose_spec(tuned, fingerprints)
+    assert detector_spec(base, fingerprints) != detector_spec(compose(["+experiment=A1", "seed=1"]), fingerprints)

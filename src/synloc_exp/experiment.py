@@ -46,7 +46,9 @@ LOCSIM_REPORTED = (
     "frame_accuracy",
 )
 # Keys of the detector and pose nodes that only matter at inference: changing them retrains nothing.
-INFERENCE_ONLY = {"detector": ("inference",), "pose": ("inference",)}
+# Dotted keys of the detector and pose nodes that do not change the trained weights: inference settings and
+# data-loader throughput knobs. Changing them retrains nothing.
+NOT_TRAINING = ("inference", "data.num_workers", "data.val_batch_size")
 # Pipeline keys that change how fast results come, not what they are.
 RUNTIME_ONLY = ("num_workers", "device", "frames_per_batch", "detector_batch_size", "pose_batch_size")
 
@@ -56,12 +58,21 @@ def _plain(node) -> Any:
 
 
 def _without(node: Mapping, keys) -> dict:
-    return {k: v for k, v in _plain(node).items() if k not in keys}
+    """A plain copy of ``node`` without the given dotted keys."""
+    out = _plain(node)
+    for key in keys:
+        *parents, leaf = key.split(".")
+        target = out
+        for parent in parents:
+            target = target.get(parent) if isinstance(target, dict) else None
+        if isinstance(target, dict):
+            target.pop(leaf, None)
+    return out
 
 
 # -- stage specs: exactly what each stage depends on --------------------------------------------------
 def detector_spec(cfg: DictConfig, fingerprints: Mapping[str, str]) -> dict:
-    detector = _without(cfg.detector, INFERENCE_ONLY["detector"])
+    detector = _without(cfg.detector, NOT_TRAINING)
     spec = {
         "detector": detector,
         "seed": cfg.seed,
@@ -75,7 +86,7 @@ def detector_spec(cfg: DictConfig, fingerprints: Mapping[str, str]) -> dict:
 
 def pose_spec(cfg: DictConfig, fingerprints: Mapping[str, str]) -> dict:
     return {
-        "pose": _without(cfg.pose, INFERENCE_ONLY["pose"]),
+        "pose": _without(cfg.pose, NOT_TRAINING),
         "seed": cfg.seed,
         "precision": cfg.trainer.precision,
         "data": {split: fingerprints[split] for split in _train_splits(cfg.pose)},
