@@ -1,0 +1,72 @@
+"""The user's workflow through the real CLI: the smoke ablation sweep, what lands in MLflow, the summary, reruns."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+ARMS = {"C", "B1", "B2", "A1", "A2", "GT", "bbox_bottom"}
+
+
+def _run(args, tmp_path, timeout):
+    env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'mlflow.db'}"}
+    overrides = [f"paths.data_dir={tmp_path / 'data'}", f"paths.cache_dir={tmp_path / 'cache'}",
+                 f"paths.outputs_dir={tmp_path / 'outputs'}"]
+    start = time.perf_counter()
+    done = subprocess.run([sys.executable, "-m", "synloc_exp", *args, *overrides], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-5000:]
+    return time.perf_counter() - start
+
+
+@pytest.mark.slow
+def test_smoke_ablation_sweep_end_to_end(tmp_path):
+    first = _run(["+sweeps=ablations", "scale=smoke"], tmp_path, timeout=1500)
+    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    experiment = client.get_experiment_by_name("synloc-exp")
+    runs = client.search_runs([experiment.experiment_id], max_results=1000)
+    parents = [r for r in runs if r.info.run_name == "sweep:ablations"]
+    assert len(parents) == 1 and parents[0].info.status == "FINISHED"
+    parent_id = parents[0].info.run_id
+    children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent_id]
+    arms = {r.data.tags.get("experiment"): r for r in children if r.data.tags.get("task") == "experiment"}
+    assert set(arms) == ARMS
+    for name, run in arms.items():
+        assert run.info.status == "FINISHED", name
+        for key in ("test/map_locsim", "test/map_locsim_tau5", "test/frame_accuracy", "val/score_threshold"):
+            assert key in run.data.metrics, (name, key)
+        assert run.data.params["task.experiment"] == name
+        assert run.data.tags["git_commit"] and run.data.tags["scale"] == "smoke"
+        artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
+        assert {"config.yaml", "predictions", "submission", "pr_curve.png", "metrics.json"} <= artifacts, name
+    assert "test/box_AP_S" in arms["A1"].data.metrics and "test/box_AP_S" not in arms["GT"].data.metrics
+    assert "test/gc_curve_mae_px" in arms["A1"].data.metrics
+    # Training stages ran once each, as child runs of the experiment that first needed them.
+    training = [r for r in runs if r.data.tags.get("stage") in ("train_detector", "train_pose")]
+    assert sorted(r.data.tags["stage"] for r in training) == ["train_detector", "train_detector", "train_pose"]
+    summary = (tmp_path / "outputs" / "ablations" / "summary.md").read_text()
+    for heading in ("Table 1", "Table 2", "upper bound", "Stages"):
+        assert heading in summary
+    assert "A1 (this run)" in summary and "97.44" in summary
+    assert "summary.md" in {a.path for a in client.list_artifacts(parent_id)}
+
+    second = _run(["+sweeps=ablations", "scale=smoke"], tmp_path, timeout=900)
+    latest = max((tmp_path / "outputs" / "ablations").glob("*/"), key=lambda p: p.stat().st_mtime)
+    stages = [s for p in latest.glob("*/stages.json") for s in json.loads(p.read_text())]
+    assert stages and all(s["cached"] for s in stages)
+    assert second < first
+
+
+@pytest.mark.slow
+def test_one_experiment_at_smoke_scale_through_the_cli(tmp_path):
+    _run(["+experiment=A1", "scale=smoke", f"hydra.run.dir={tmp_path / 'run'}"], tmp_path, timeout=600)
+    assert (tmp_path / "run" / "submission_test.zip").is_file()
+    result = json.loads((tmp_path / "run" / "result.json").read_text())
+    assert result["experiment"] == "A1" and 0.0 <= result["metrics"]["test/map_locsim"] <= 1.0
