@@ -35,16 +35,6 @@ BOX_METRIC_NAMES = {
     "ARm": "box_AR_M",
     "ARl": "box_AR_L",
 }
-LOCSIM_REPORTED = (
-    "map_locsim",
-    "ap50_locsim",
-    "ap75_locsim",
-    "precision",
-    "recall",
-    "f1",
-    "score_threshold",
-    "frame_accuracy",
-)
 # Keys of the detector and pose nodes that only matter at inference: changing them retrains nothing.
 # Dotted keys of the detector and pose nodes that do not change the trained weights: inference settings and
 # data-loader throughput knobs. Changing them retrains nothing.
@@ -229,7 +219,7 @@ def required_splits(cfg: DictConfig) -> list[str]:
 def evaluate_splits(cfg: DictConfig, root: Path, predictions: Mapping[str, Path], out_dir: Path) -> dict:
     """Threshold chosen on ``experiment.threshold_split`` at tau 1, applied unchanged to every split."""
     from synloc_exp.data.format import annotation_path
-    from synloc_exp.evaluation import evaluate_boxes, evaluate_locsim, geometric_consistency
+    from synloc_exp.evaluation import REPORTED_KEYS, evaluate_boxes, evaluate_locsim, geometric_consistency
 
     exp = cfg.task
     metrics: dict[str, float] = {}
@@ -242,7 +232,7 @@ def evaluate_splits(cfg: DictConfig, root: Path, predictions: Mapping[str, Path]
         results = read_json(path)
         for tau, suffix in ((1.0, ""), (5.0, "_tau5")):
             stats = evaluate_locsim(gt, results, tau=tau, score_threshold=threshold)
-            metrics.update({f"{split}/{k}{suffix}": float(stats[k]) for k in LOCSIM_REPORTED if k in stats})
+            metrics.update({f"{split}/{k}{suffix}": float(stats[k]) for k in REPORTED_KEYS if k in stats})
         if cfg.tiling.strategy != "gt":
             boxes = evaluate_boxes(gt, results, area_scale=box_area_scale(cfg, gt))
             metrics.update(

@@ -54,6 +54,17 @@ LOCSIM_KEYS = (
     "num_gt",
     "num_detections",
 )
+# The statistics a table or a run reports (the devkit's stats at the chosen threshold, and AP at 0.5 / 0.75).
+REPORTED_KEYS = (
+    "map_locsim",
+    "ap50_locsim",
+    "ap75_locsim",
+    "precision",
+    "recall",
+    "f1",
+    "score_threshold",
+    "frame_accuracy",
+)
 
 
 def locsim(dist2: np.ndarray, tau: float = 1.0) -> np.ndarray:

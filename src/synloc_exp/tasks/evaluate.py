@@ -15,6 +15,7 @@ from omegaconf import DictConfig
 
 from synloc_exp.evaluation import (
     LOCSIM_KEYS,
+    REPORTED_KEYS,
     evaluate_bbox_surrogate,
     evaluate_boxes,
     evaluate_locsim,
@@ -28,17 +29,6 @@ from synloc_exp.evaluation import (
 from synloc_exp.io import write_json
 
 log = logging.getLogger(__name__)
-
-TABLE_KEYS = (
-    "map_locsim",
-    "ap50_locsim",
-    "ap75_locsim",
-    "precision",
-    "recall",
-    "f1",
-    "score_threshold",
-    "frame_accuracy",
-)
 
 
 def _enabled(option, available: bool, name: str) -> bool:
@@ -130,7 +120,7 @@ def run(cfg: DictConfig, tracker) -> dict[str, float]:
     metrics_path = write_json(out_dir / "metrics.json", metrics, indent=1)
     tracker.log_artifact(metrics_path)
     tracker.log_params({"evaluate.predictions_file": source, "evaluate.num_predictions": len(results)})
-    table = metrics_table(rows, TABLE_KEYS)
+    table = metrics_table(rows, REPORTED_KEYS)
     extra = [
         f"{name}: " + ", ".join(f"{k.split('/', 1)[1]} {v:.4f}" for k, v in metrics.items() if k.startswith(prefix))
         for name, prefix in (("box AP", "box/"), ("geometric consistency", "consistency/"))
