@@ -285,7 +285,6 @@ def _stage_cfg(root: Path, tmp: Path, epochs: int):
     return compose(
         [
             "task=train_pose",
-            "+pose=default",
             "data=synloc",
             f"data.root={root}",
             "data.scale=1.0",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -37,8 +39,16 @@ def test_rtmpose_x_head_layout_at_288x384():
     assert x.shape == (1, 2, 576) and y.shape == (1, 2, 768)
 
 
+def test_rtmpose_sides_that_are_multiples_of_16():
+    net = RTMPose(input_size=(48, 64)).eval()
+    assert net.head.in_featuremap_size == (2, 2)
+    with torch.no_grad():
+        x, y = net(torch.rand(1, 3, 64, 48) * 255)
+    assert x.shape == (1, 2, 96) and y.shape == (1, 2, 128)
+
+
 def test_rtmpose_rejects_wrong_input_size():
-    with pytest.raises(ValueError, match="multiples of 32"):
+    with pytest.raises(ValueError, match="multiples of 16"):
         RTMPose(input_size=(100, 128))
     net = RTMPose(input_size=(64, 96))
     with pytest.raises(ValueError, match="RGB crops"):
@@ -234,3 +244,32 @@ def test_converter_rejects_another_model_size():
 def test_map_key():
     assert map_key("module.backbone.stem.0.conv.weight") == "backbone.stem.0.conv.weight"
     assert map_key("data_preprocessor.mean") is None
+
+
+# ---- configs --------------------------------------------------------------------------------------------
+POSE_CONFIGS = sorted(p.stem for p in (Path(__file__).resolve().parents[1] / "conf" / "pose").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("name", POSE_CONFIGS)
+def test_pose_config_composes_and_instantiates(name, tmp_path):
+    from hydra.utils import instantiate
+
+    from synloc_exp.config import compose
+    from synloc_exp.pose.train import build_module
+
+    cfg = compose(["task=train_pose", f"pose={name}"])
+    module = build_module(cfg)
+    w, h = cfg.pose.input_size
+    assert module.net.input_size == (w, h) and module.codec.bins == (2 * w, 2 * h)
+    data = instantiate(cfg.pose.data, root=str(tmp_path), cache_dir=str(tmp_path), _convert_="all")
+    assert data.settings.input_size == (w, h) and data.augment is not None
+    assert cfg.pose.trainer.max_epochs >= 1
+
+
+def test_paper_pose_preset_is_rtmpose_x_at_288x384():
+    from synloc_exp.config import compose
+
+    cfg = compose(["task=train_pose", "pose=rtmpose_x"])
+    assert list(cfg.pose.input_size) == [288, 384]
+    assert (cfg.pose.net.deepen_factor, cfg.pose.net.widen_factor) == (1.33, 1.25)
+    assert cfg.pose.module.optimizer.lr == 1e-4 and cfg.pose.module.scheduler.min_lr == 5e-6

@@ -20,13 +20,19 @@ STD_RGB = (58.395, 57.12, 57.375)
 STRIDE = 32
 
 
+def featuremap_length(pixels: int) -> int:
+    """Length of the stride-32 map along an input side: five 3x3 stride-2 convs with padding 1 each give
+    ``ceil(n / 2)``, so ``ceil(pixels / 32)`` (sides that are multiples of 16, such as 48, are allowed)."""
+    return -(-pixels // STRIDE)
+
+
 class RTMPose(nn.Module):
     """Top-down two-stage pose network.
 
     Args:
         deepen_factor, widen_factor: CSPNeXt size (see :data:`synloc_exp.models.cspnext.PRESETS`).
         num_keypoints: K.
-        input_size: (width, height), both multiples of 32.
+        input_size: (width, height), multiples of 16 (mmpose uses multiples of 32, e.g. 192x256).
         simcc_split_ratio: SimCC bins per pixel.
         hidden_dims, s, expansion_factor: the GAU block.
         expand_ratio, channel_attention: CSPNeXt's CSP layers.
@@ -49,8 +55,8 @@ class RTMPose(nn.Module):
     ) -> None:
         super().__init__()
         w, h = int(input_size[0]), int(input_size[1])
-        if w % STRIDE or h % STRIDE or w <= 0 or h <= 0:
-            raise ValueError(f"RTMPose: input_size (w, h) must be positive multiples of {STRIDE}, got {input_size}")
+        if w % 16 or h % 16 or w <= 0 or h <= 0:
+            raise ValueError(f"RTMPose: input_size (w, h) must be positive multiples of 16, got {input_size}")
         self.input_size = (w, h)
         # The constructor arguments, stored in training checkpoints so inference can rebuild the network.
         self.config = {
@@ -79,7 +85,7 @@ class RTMPose(nn.Module):
             in_channels=self.backbone.out_channels[-1],
             num_keypoints=num_keypoints,
             input_size=self.input_size,
-            in_featuremap_size=(w // STRIDE, h // STRIDE),
+            in_featuremap_size=(featuremap_length(w), featuremap_length(h)),
             simcc_split_ratio=simcc_split_ratio,
             hidden_dims=hidden_dims,
             s=s,

@@ -210,6 +210,7 @@ def build_crop_cache(dataset, cache_root: str | os.PathLike, fingerprint: str, s
     with FileLock(str(path) + ".lock"):
         if not (path / "index.npz").is_file():
             tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=root))
+            tmp.chmod(0o755)  # mkdtemp makes it private; the cache is shared by every run of the user
             try:
                 _cut_crops(dataset, tmp, settings)
                 write_json(tmp / "meta.json", {"fingerprint": fingerprint, "settings": asdict(settings)})

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import math
+import time
 from collections.abc import Callable, Sequence
 
 import lightning as L
@@ -133,8 +134,17 @@ class PoseModule(L.LightningModule):
         self.log("train/lr", self.optimizers().param_groups[0]["lr"], batch_size=len(batch["image"]))
         return loss
 
+    def on_train_epoch_start(self) -> None:
+        self._epoch_start = time.perf_counter()
+        self._epoch_crops = 0
+
+    def on_train_epoch_end(self) -> None:
+        seconds = time.perf_counter() - self._epoch_start
+        self.log_dict({"train/epoch_s": seconds, "train/crops_per_s": self._epoch_crops / max(seconds, 1e-9)})
+
     @torch.no_grad()
     def on_train_batch_end(self, outputs, batch, batch_idx: int) -> None:
+        self._epoch_crops = getattr(self, "_epoch_crops", 0) + len(batch["image"])
         if self.ema_net is None:
             return
         m = (1 - self.ema_momentum) * math.exp(-float(1 + self.ema_steps.item()) / self.ema_gamma)

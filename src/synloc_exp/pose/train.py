@@ -39,7 +39,7 @@ class AtomicCheckpointIO(TorchCheckpointIO):
 
 def _pose_cfg(cfg: DictConfig) -> DictConfig:
     if "pose" not in cfg:
-        raise ValueError("config has no 'pose' node: add `pose: default` to the defaults (or pass +pose=default)")
+        raise ValueError("config has no 'pose' node: add `pose: default` to the defaults")
     return cfg.pose
 
 
