@@ -5,7 +5,7 @@ hydra:
   mode: MULTIRUN
   sweep:
     dir: ${paths.outputs_dir}/ablations/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+    subdir: ${hydra.job.num}_${task.experiment}
   sweeper:
     params:
       +experiment: C,B1,B2,A1,A2,GT,bbox_bottom

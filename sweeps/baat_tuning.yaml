@@ -5,7 +5,7 @@ hydra:
   mode: MULTIRUN
   sweep:
     dir: ${paths.outputs_dir}/baat_tuning/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+    subdir: ${hydra.job.num}_${task.experiment}
   sweeper:
     params:
       +experiment: A1

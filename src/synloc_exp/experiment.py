@@ -270,15 +270,16 @@ def run(cfg: DictConfig, tracker) -> dict[str, float]:
         }
     )
     detector, pose = model_stages(cfg, cache, tracker, fingerprints)
-    predictions = {}
+    predictions, throughput = {}, {}
     for split in exp.splits:
         detections = detect_stage(cfg, cache, split, root, fingerprints[split], detector)
         stage = localize_stage(cfg, cache, split, root, fingerprints[split], detections, pose)
         predictions[split] = stage["predictions"]
-        tracker.log_metrics({f"{split}/detect_{k}": v for k, v in detections.metrics.items()})
-        tracker.log_metrics({f"{split}/localize_{k}": v for k, v in stage.metrics.items()})
+        throughput.update({f"{split}/detect_{k}": v for k, v in detections.metrics.items()})
+        throughput.update({f"{split}/localize_{k}": v for k, v in stage.metrics.items()})
     out_dir = Path(cfg.paths.output_dir)
     evaluation = evaluate_splits(cfg, root, predictions, out_dir)
+    evaluation["metrics"].update(throughput)
     stages = [
         {
             "experiment": exp.experiment,

@@ -84,6 +84,7 @@ def log_experiment(
         out_dir / "result.json",
         {
             "experiment": task.experiment,
+            "overrides": job_overrides(),
             "metrics": evaluation["metrics"],
             "threshold": threshold,
             "stages": stages,
@@ -98,6 +99,13 @@ def log_experiment(
         },
         indent=1,
     )
+
+
+def job_overrides() -> list[str]:
+    """The command-line (and sweep) overrides of this Hydra job; empty outside Hydra."""
+    from hydra.core.hydra_config import HydraConfig
+
+    return list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
 
 
 def comparison_figure(outputs: Mapping[str, Mapping]):

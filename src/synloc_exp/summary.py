@@ -162,6 +162,29 @@ def geometry_table(results: Mapping[str, Mapping[str, float]], experiment: str =
     return _table(["metric", f"{experiment} (this run)", "paper"], rows)
 
 
+TILING_COLUMNS = (
+    ("windows / frame", "detect_windows_per_frame", "{:.2f}"),
+    ("mean window area (px)", "detect_window_mean_area_px", "{:.0f}"),
+    ("BAAT iterations / frame", "detect_baat_iterations_per_frame", "{:.2f}"),
+    ("BAAT ms / frame", "detect_baat_ms_per_frame", "{:.2f}"),
+    ("detect frames/s", "detect_frames_per_second", "{:.2f}"),
+    ("localize frames/s", "localize_frames_per_second", "{:.2f}"),
+    ("dropped rays", "localize_dropped_rays", "{:.0f}"),
+)
+
+
+def tiling_table(results: Mapping[str, Mapping[str, float]], split: str = "test") -> str:
+    """Windows, their area and BAAT's iterations per frame, and throughput, per experiment."""
+    rows = []
+    for name, metrics in results.items():
+        cells = []
+        for _, key, form in TILING_COLUMNS:
+            value = metrics.get(f"{split}/{key}")
+            cells.append("--" if value is None else form.format(value))
+        rows.append([name] + cells)
+    return _table(["experiment"] + [label for label, _, _ in TILING_COLUMNS], rows)
+
+
 def stage_table(stages: list[Mapping]) -> str:
     rows = [
         [
@@ -178,26 +201,21 @@ def stage_table(stages: list[Mapping]) -> str:
 
 
 def render(results: Mapping[str, Mapping[str, float]], stages: list[Mapping], header: Mapping[str, str]) -> str:
-    """The whole summary as markdown."""
+    """The whole summary as markdown; the paper's layouts when the sweep holds the ablation's arms."""
     meta = "\n".join(f"- {k}: {v}" for k, v in header.items())
-    return (
-        "\n\n".join(
-            [
-                "# Ablation summary",
-                meta,
-                "## Table 1: main result (LocSim x 100)",
-                table1(results),
-                "## Table 2: detection ablation (public test / test split)",
-                table2(results),
-                "## Detection upper bound (Table 4) and the bbox surrogate",
-                upper_bound_table(results),
-                "## mAP-LocSim details per experiment (test, threshold from val)",
-                locsim_table(results),
-                "## Geometric consistency (Table 3)",
-                geometry_table(results),
-                "## Stages: wall time and peak memory",
-                stage_table(stages),
-            ]
-        )
-        + "\n"
-    )
+    parts = ["# Sweep summary", meta]
+    if set(TABLE2_ORDER) & set(results):
+        parts += [
+            "## Table 1: main result (LocSim x 100)",
+            table1(results),
+            "## Table 2: detection ablation (test split; S/M/L by 4K-equivalent area)",
+            table2(results),
+            "## Detection upper bound (Table 4) and the bbox surrogate",
+            upper_bound_table(results),
+        ]
+    parts += ["## mAP-LocSim per experiment (test, threshold from val)", locsim_table(results)]
+    if any(f"test/{key}" in m for m in results.values() for key in PAPER_GEOMETRY):
+        parts += ["## Geometric consistency (Table 3)", geometry_table(results)]
+    parts += ["## Tiling and throughput (test)", tiling_table(results)]
+    parts += ["## Stages: wall time and peak memory", stage_table(stages)]
+    return "\n\n".join(parts) + "\n"

@@ -28,14 +28,21 @@ PARENT_ENV = "SYNLOC_PARENT_RUN_ID"
 RESULT_FILE = "result.json"
 
 
-def collect_results(sweep_dir: Path) -> tuple[dict[str, dict], list[dict], dict[str, dict]]:
-    """Per experiment: metrics, stage timings, and artifact paths, from every finished job's result file."""
+def result_label(result: dict, swept: list[str]) -> str:
+    """The experiment's name, plus the values of the swept keys other than the experiment itself."""
+    values = [o for o in result.get("overrides", []) if o.split("=", 1)[0].lstrip("+~") in swept]
+    return result["experiment"] + (f" ({', '.join(values)})" if values else "")
+
+
+def collect_results(sweep_dir: Path, swept: list[str] = ()) -> tuple[dict[str, dict], list[dict], dict[str, dict]]:
+    """Per job label: metrics, stage timings, and artifact paths, from every finished job's result file."""
     metrics, stages, outputs = {}, [], {}
     for path in sorted(sweep_dir.glob(f"*/{RESULT_FILE}"), key=lambda p: p.stat().st_mtime):
         result = read_json(path)
-        metrics[result["experiment"]] = result["metrics"]
-        stages += result["stages"]
-        outputs[result["experiment"]] = result["outputs"]
+        label = result_label(result, swept)
+        metrics[label] = result["metrics"]
+        stages += [{**s, "experiment": label} for s in result["stages"]]
+        outputs[label] = result["outputs"]
     return metrics, stages, outputs
 
 
@@ -92,7 +99,8 @@ class SweepTracking(Callback):
         from synloc_exp.summary import render
 
         sweep_dir = Path(config.hydra.sweep.dir)
-        metrics, stages, outputs = collect_results(sweep_dir)
+        swept = [k.lstrip("+~") for k in config.hydra.sweeper.params or {} if k.lstrip("+~") != "experiment"]
+        metrics, stages, outputs = collect_results(sweep_dir, swept)
         if not metrics:
             return None
         header = {
