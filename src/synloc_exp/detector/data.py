@@ -101,11 +101,13 @@ def cache_key(
     min_visible_fraction: float,
     min_size: float,
     jpeg_quality: int,
+    scale: float = 1.0,
 ) -> dict[str, Any]:
     """Everything that changes a cache's content (the slice and overlap only matter for crops)."""
     key: dict[str, Any] = {
         "version": CACHE_VERSION,
         "fingerprint": fingerprint,
+        "scale": float(scale),
         "domain": domain,
         "input_size": int(input_size),
         "min_visible_fraction": float(min_visible_fraction),
@@ -128,8 +130,13 @@ def build_window_cache(
     min_visible_fraction: float = 0.25,
     min_size: float = 2.0,
     jpeg_quality: int = 95,
+    scale: float = 1.0,
+    images_root: str | os.PathLike | None = None,
 ) -> Path:
     """Cut (or reuse) the cache of one split; returns its folder (``index.json`` + ``images/``).
+
+    ``scale`` and ``images_root`` are ``SynLocDataset``'s (frames at another resolution or in another folder
+    than the annotations, e.g. the full-HD release).
 
     The folder is ``<cache_dir>/detector/<split>-<domain>-<hash of cache_key>``. Building happens under a
     file lock in a temporary sibling folder renamed into place at the end, so concurrent runs build it once
@@ -140,7 +147,7 @@ def build_window_cache(
     if domain not in DOMAINS:
         raise ValueError(f"detector train_domain must be one of {DOMAINS}, got {domain!r}")
     key = cache_key(
-        dataset_fingerprint(data_root, split),
+        dataset_fingerprint(data_root, split, images_root=images_root),
         domain,
         input_size,
         slice_size,
@@ -148,6 +155,7 @@ def build_window_cache(
         min_visible_fraction,
         min_size,
         jpeg_quality,
+        scale,
     )
     folder = Path(cache_dir) / "detector" / f"{split}-{domain}-{config_hash(key)}"
     if (folder / INDEX_FILE).is_file():
@@ -156,7 +164,7 @@ def build_window_cache(
     with FileLock(str(folder) + ".lock"):
         if (folder / INDEX_FILE).is_file():
             return folder
-        dataset = SynLocDataset(data_root, split)
+        dataset = SynLocDataset(data_root, split, scale=scale, images_root=images_root)
         tmp = folder.with_name(folder.name + f".tmp{os.getpid()}")
         shutil.rmtree(tmp, ignore_errors=True)
         (tmp / "images").mkdir(parents=True)
@@ -454,6 +462,7 @@ class DetectorDataModule(L.LightningDataModule):
         min_visible_fraction, min_size: the visible-fraction rule (module docstring).
         jpeg_quality: cache encoding quality.
         flip_prob, scale_range, hsv_gains, mosaic_prob: training augmentations (``WindowDataset``).
+        scale, images_root: ``SynLocDataset``'s, for frames at another resolution or in another folder.
     """
 
     def __init__(
@@ -477,6 +486,8 @@ class DetectorDataModule(L.LightningDataModule):
         scale_range: Sequence[float] = (0.75, 1.25),
         hsv_gains: Sequence[float] = (0.015, 0.5, 0.3),
         mosaic_prob: float = 0.0,
+        scale: float = 1.0,
+        images_root: str | os.PathLike | None = None,
     ) -> None:
         super().__init__()
         if train_domain not in DOMAINS:
@@ -496,6 +507,8 @@ class DetectorDataModule(L.LightningDataModule):
         self.min_visible_fraction = float(min_visible_fraction)
         self.min_size = float(min_size)
         self.jpeg_quality = int(jpeg_quality)
+        self.scale = float(scale)
+        self.images_root = images_root
         self.augment = {
             "flip_prob": flip_prob,
             "scale_range": tuple(scale_range),
@@ -517,6 +530,8 @@ class DetectorDataModule(L.LightningDataModule):
             min_visible_fraction=self.min_visible_fraction,
             min_size=self.min_size,
             jpeg_quality=self.jpeg_quality,
+            scale=self.scale,
+            images_root=self.images_root,
         )
 
     def prepare_data(self) -> None:

@@ -125,7 +125,7 @@ def detect(
 
 def load_detector(checkpoint: str | os.PathLike, map_location: str | torch.device = "cpu") -> YOLODetector:
     """The network of a ``DetectorModule`` Lightning checkpoint (its ``detector_net`` config + weights),
-    in eval mode. Uses the EMA weights when the checkpoint was saved with them averaged in."""
+    in eval mode. Takes the EMA weights when the module kept an EMA."""
     path = Path(checkpoint)
     if not path.is_file():
         raise FileNotFoundError(f"detector checkpoint {path} does not exist")
@@ -133,6 +133,8 @@ def load_detector(checkpoint: str | os.PathLike, map_location: str | torch.devic
     if "detector_net" not in ckpt:
         raise ValueError(f"{path}: not a DetectorModule checkpoint (no 'detector_net' entry)")
     net = YOLODetector(**ckpt["detector_net"])
-    state = {k[len("net.") :]: v for k, v in ckpt["state_dict"].items() if k.startswith("net.")}
+    weights = ckpt["state_dict"]
+    prefix = "ema_net." if any(k.startswith("ema_net.") for k in weights) else "net."
+    state = {k[len(prefix) :]: v for k, v in weights.items() if k.startswith(prefix)}
     net.load_state_dict(state)
     return net.eval()

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
+import copy
 import logging
 import math
 from collections.abc import Callable, Iterable
@@ -17,11 +16,9 @@ from synloc_exp.detector.data import coco_ground_truth
 from synloc_exp.detector.inference import postprocess
 from synloc_exp.detector.loss import DetectionLoss
 from synloc_exp.detector.net import YOLODetector
+from synloc_exp.evaluation import evaluate_boxes
 
 log = logging.getLogger(__name__)
-
-# The twelve COCO box statistics, in COCOeval.stats order.
-BOX_STAT_NAMES = ("AP", "AP50", "AP75", "APs", "APm", "APl", "AR1", "AR10", "AR100", "ARs", "ARm", "ARl")
 
 
 def warmup_cosine(
@@ -38,26 +35,6 @@ def warmup_cosine(
         return min_lr_ratio + (1 - min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
 
     return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
-
-
-def coco_box_stats(gt: dict[str, Any], detections: list[dict[str, Any]]) -> dict[str, float]:
-    """The twelve COCO box statistics (``BOX_STAT_NAMES``) of ``detections`` (COCO result dicts) against
-    ``gt`` (a COCO dict; ``iscrowd=1`` annotations are ignore regions)."""
-    if not gt["annotations"] or not detections:
-        return dict.fromkeys(BOX_STAT_NAMES, 0.0)
-    from pycocotools.coco import COCO
-    from pycocotools.cocoeval import COCOeval
-
-    with contextlib.redirect_stdout(io.StringIO()):
-        coco_gt = COCO()
-        coco_gt.dataset = gt
-        coco_gt.createIndex()
-        coco_dt = coco_gt.loadRes(detections)
-        evaluator = COCOeval(coco_gt, coco_dt, iouType="bbox")
-        evaluator.evaluate()
-        evaluator.accumulate()
-        evaluator.summarize()
-    return {name: float(v) for name, v in zip(BOX_STAT_NAMES, evaluator.stats, strict=True)}
 
 
 def _param_groups(net: nn.Module) -> list[dict[str, Any]]:
@@ -78,6 +55,9 @@ class DetectorModule(L.LightningModule):
         scheduler: optional factory ``scheduler(optimizer, total_steps=N) -> LRScheduler`` stepped per batch.
         loss: the criterion (default ``DetectionLoss()``).
         score_threshold, nms_iou_threshold, max_detections: decoding for validation, test and predict.
+        ema_momentum, ema_gamma: an EMA of the weights with mmengine's ExpMomentumEMA schedule (RTMDet's):
+            momentum ``(1 - m) * exp(-(1 + step) / gamma) + m``, so early steps nearly copy the weights;
+            ``ema_momentum=None`` disables it. Validation, test, predict and ``load_detector`` use the EMA.
 
     Batches are ``synloc_exp.detector.data.collate`` dicts. Validation and test log the loss and the twelve
     COCO box statistics (``val/AP50`` ...) in each sample's own pixel frame (the crop for ``sahi_crops``, the
@@ -94,6 +74,8 @@ class DetectorModule(L.LightningModule):
         score_threshold: float = 0.001,
         nms_iou_threshold: float = 0.65,
         max_detections: int = 300,
+        ema_momentum: float | None = 2e-4,
+        ema_gamma: float = 2000.0,
     ) -> None:
         super().__init__()
         self.net = net
@@ -103,12 +85,23 @@ class DetectorModule(L.LightningModule):
         self.score_threshold = float(score_threshold)
         self.nms_iou_threshold = float(nms_iou_threshold)
         self.max_detections = int(max_detections)
+        self.ema_momentum = ema_momentum
+        self.ema_gamma = float(ema_gamma)
+        self.ema_net: YOLODetector | None = None
+        if ema_momentum is not None:
+            self.ema_net = copy.deepcopy(net).requires_grad_(False)
+        self.register_buffer("ema_steps", torch.zeros((), dtype=torch.int64))
         self._eval_images: list[dict[str, Any]] = []
         self._eval_detections: list[dict[str, Any]] = []
         log.info("YOLODetector: %.2fM parameters", net.num_parameters() / 1e6)
 
+    @property
+    def inference_net(self) -> YOLODetector:
+        """The weights evaluated and exported: the EMA when enabled."""
+        return self.ema_net if self.ema_net is not None else self.net
+
     def forward(self, images: torch.Tensor):
-        return self.net(images)
+        return self.inference_net(images)
 
     def _losses(self, batch: dict[str, Any], output) -> dict[str, torch.Tensor]:
         return self.loss(
@@ -129,6 +122,22 @@ class DetectorModule(L.LightningModule):
         self.log("train/num_fg", losses["num_fg"].float() / size, on_step=False, on_epoch=True, batch_size=size)
         return losses["loss"]
 
+    @torch.no_grad()
+    def on_train_batch_end(self, outputs, batch, batch_idx: int) -> None:
+        if self.ema_net is None:
+            return
+        m = (1 - self.ema_momentum) * math.exp(-float(1 + self.ema_steps.item()) / self.ema_gamma)
+        m += self.ema_momentum
+        # parameters()/buffers() list each tensor once: the head's shared convs must be averaged once.
+        for ema, src in zip(self.ema_net.parameters(), self.net.parameters(), strict=True):
+            ema.lerp_(src, m)
+        for ema, src in zip(self.ema_net.buffers(), self.net.buffers(), strict=True):
+            if ema.dtype.is_floating_point:
+                ema.lerp_(src, m)
+            else:
+                ema.copy_(src)
+        self.ema_steps += 1
+
     def _detect(self, output, meta: list[dict[str, Any]]) -> list[dict[str, Any]]:
         dets = postprocess(
             output.cls_logits, output.boxes, self.score_threshold, self.nms_iou_threshold, self.max_detections
@@ -143,7 +152,7 @@ class DetectorModule(L.LightningModule):
         return results
 
     def _eval_step(self, batch: dict[str, Any], prefix: str) -> None:
-        output = self.net(batch["images"])
+        output = self.inference_net(batch["images"])
         losses = self._losses(batch, output)
         self.log(f"{prefix}/loss", losses["loss"], on_epoch=True, batch_size=batch["images"].shape[0])
         for m, det in zip(batch["meta"], self._detect(output, batch["meta"]), strict=True):
@@ -172,7 +181,7 @@ class DetectorModule(L.LightningModule):
             for det in detections
             for (x1, y1, x2, y2), s in zip(det["boxes"], det["scores"], strict=True)
         ]
-        stats = coco_box_stats(gt, results)
+        stats = evaluate_boxes(gt, results)
         # Every rank evaluated the gathered set, so the values agree and need no reduction.
         self.log_dict({f"{prefix}/{k}": v for k, v in stats.items()})
         return stats
@@ -197,7 +206,7 @@ class DetectorModule(L.LightningModule):
         self._eval_epoch_end("test")
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int) -> list[dict[str, Any]]:
-        return self._detect(self.net(batch["images"]), batch["meta"])
+        return self._detect(self.inference_net(batch["images"]), batch["meta"])
 
     def configure_optimizers(self):
         optimizer = self.optimizer_factory(_param_groups(self.net))

@@ -1,0 +1,172 @@
+"""Detector training: a smoke run lowers the loss, the stage resumes after an interruption, checkpoints load
+for inference, and every shipped detector config composes and builds."""
+
+from __future__ import annotations
+
+from functools import partial
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+
+from synloc_exp.config import compose
+from synloc_exp.detector.data import DetectorDataModule
+from synloc_exp.detector.inference import detect, load_detector
+from synloc_exp.detector.module import DetectorModule, warmup_cosine
+from synloc_exp.detector.net import YOLODetector
+from synloc_exp.evaluation import BOX_KEYS
+from test_detector import make_fake_dataset  # tests/ is on sys.path under pytest
+
+CONF = Path(__file__).resolve().parents[1] / "conf" / "detector"
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Two intra-op threads on a shared two-core machine run an order of magnitude slower than one."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def fake_root(tmp_path_factory) -> Path:
+    return make_fake_dataset(tmp_path_factory.mktemp("fake_train"), {"train": 4, "val": 2, "test": 2}, people=8)
+
+
+class LossRecorder(L.Callback):
+    def __init__(self) -> None:
+        self.losses: list[float] = []
+        self.val_losses: list[float] = []
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        self.losses.append(float(outputs["loss"]))
+
+    def on_validation_epoch_end(self, trainer, pl_module) -> None:
+        self.val_losses.append(float(trainer.callback_metrics["val/loss"]))
+
+
+def test_smoke_training_lowers_the_loss(fake_root, tmp_path):
+    torch.manual_seed(0)
+    datamodule = DetectorDataModule(
+        fake_root,
+        tmp_path,
+        "sahi_crops",
+        input_size=96,
+        slice_size=96,
+        overlap=0.2,
+        batch_size=8,
+        val_batch_size=48,
+        scale_range=(1.0, 1.0),
+    )
+    module = DetectorModule(
+        YOLODetector(0.167, 0.125),
+        partial(torch.optim.AdamW, lr=4e-3),
+        partial(warmup_cosine, warmup_steps=5),
+        ema_momentum=0.05,
+        ema_gamma=10,
+    )
+    recorder = LossRecorder()
+    trainer = L.Trainer(
+        max_epochs=6,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        callbacks=[recorder],
+    )
+    trainer.fit(module, datamodule=datamodule)
+    losses = recorder.losses
+    assert len(losses) >= 60
+    assert np.mean(losses[-8:]) < 0.85 * np.mean(losses[:8])
+    assert recorder.val_losses[-1] < recorder.val_losses[0]
+    assert set(BOX_KEYS) <= {k.removeprefix("val/") for k in trainer.callback_metrics}
+    predictions = trainer.predict(module, datamodule=datamodule)
+    first = predictions[0][0]
+    assert first["boxes"].shape[1] == 4 and len(first["boxes"]) == len(first["scores"])
+    meta = datamodule.dataset("test")[0]["meta"]
+    assert (first["boxes"][:, 2] <= meta["width"] + 1e-3).all()
+
+
+def smoke_overrides(root: Path, tmp_path: Path, **extra: str) -> list[str]:
+    values = {
+        "data": "synloc",
+        "data.root": str(root),
+        "data.splits": "[train,val,test]",
+        "data.scale": "1.0",
+        "paths.cache_dir": str(tmp_path / "cache"),
+        "grid.slice_size": "96",
+        "detector.input_size": "96",
+        "detector.epochs": "1",
+        "detector.batch_size": "8",
+        "detector.net.widen_factor": "0.125",
+        "detector.data.num_workers": "0",
+        "detector.data.val_batch_size": "16",
+        "trainer.accelerator": "cpu",
+        "+trainer.enable_progress_bar": "false",
+        "trainer.enable_model_summary": "false",
+    }
+    values.update(extra)
+    return [f"{k}={v}" for k, v in values.items()]
+
+
+def test_train_stage_resumes_after_an_interruption(fake_root, tmp_path, monkeypatch):
+    from synloc_exp.detector.train import evaluate_detector, train_detector
+
+    out_dir = tmp_path / "run"
+    cfg = compose(smoke_overrides(fake_root, tmp_path, **{"detector.epochs": "2"}))
+    original = DetectorModule.training_step
+
+    def interrupted(self, batch, batch_idx):
+        if self.current_epoch == 1 and batch_idx == 1:
+            raise RuntimeError("simulated interruption")
+        return original(self, batch, batch_idx)
+
+    monkeypatch.setattr(DetectorModule, "training_step", interrupted)
+    with pytest.raises(RuntimeError, match="simulated interruption"):
+        train_detector(cfg, out_dir, tracker=None)
+    last = out_dir / "checkpoints" / "last.ckpt"
+    assert last.is_file()
+    interrupted_step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
+    assert interrupted_step > 0
+    monkeypatch.undo()
+
+    steps_per_epoch = interrupted_step - 1  # interrupted at the second batch of the second epoch
+    calls = []
+
+    def counted(self, batch, batch_idx):
+        calls.append(batch_idx)
+        return original(self, batch, batch_idx)
+
+    monkeypatch.setattr(DetectorModule, "training_step", counted)
+    checkpoint = train_detector(cfg, out_dir, tracker=None)
+    state = torch.load(out_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    # The rerun trained the second epoch only (a fresh start would have trained two).
+    assert state["global_step"] == 2 * steps_per_epoch
+    assert 0 < len(calls) <= steps_per_epoch
+    assert checkpoint.is_file()
+
+    net = load_detector(checkpoint)
+    ((boxes, scores),) = detect(net, [np.zeros((80, 120, 3), np.uint8)], input_size=96, score_threshold=0.0)
+    assert boxes.shape[1] == 4 and len(boxes) == len(scores)
+    metrics = evaluate_detector(cfg, checkpoint, "test", "full")
+    assert set(metrics) == {f"test/full/{k}" for k in BOX_KEYS} | {"test/full/loss"}
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in CONF.glob("*.yaml")))
+def test_detector_configs_compose_and_build(name):
+    from hydra.utils import instantiate
+
+    cfg = compose([f"detector={name}"])
+    detector = cfg.detector
+    assert detector.train_domain in ("full", "sahi_crops") and detector.input_size % 32 == 0
+    assert detector.trainer.max_epochs == detector.epochs
+    net = instantiate(detector.net)
+    module = instantiate(detector.module, net=net, _convert_="all")
+    assert isinstance(module, DetectorModule)
+    if name == "yolo_l":
+        assert 22e6 < net.num_parameters() < 28e6
+        assert detector.epochs == 20 and detector.input_size == 1280
