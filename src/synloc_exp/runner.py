@@ -46,7 +46,7 @@ def open_tracker(cfg: DictConfig):
     return MlflowTracker.start(
         cfg.logger.tracking_uri,
         cfg.logger.experiment_name,
-        run_name=cfg.logger.get("run_name") or cfg.task.name,
+        run_name=cfg.logger.get("run_name") or cfg.task.get("experiment") or cfg.task.name,
         tags=run_tags(cfg),
         parent_run_id=cfg.logger.get("parent_run_id"),
     )
