@@ -193,6 +193,8 @@ class YOLODetector(nn.Module):
         self._points_cache: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
         if backbone_weights:
             load_backbone_weights(self.backbone, backbone_weights)
+        # NHWC runs the convolutions ~1.5x faster on the CPU (oneDNN) and suits tensor cores on GPUs.
+        self.to(memory_format=torch.channels_last)
 
     @classmethod
     def from_preset(cls, size: str, **kwargs) -> YOLODetector:
@@ -229,6 +231,7 @@ class YOLODetector(nn.Module):
         if height % 32 or width % 32:
             raise ValueError(f"YOLODetector input height and width must be multiples of 32, got {height}x{width}")
         x = (images.to(self.pixel_mean.dtype) - self.pixel_mean) / self.pixel_std
+        x = x.contiguous(memory_format=torch.channels_last)
         levels = self.head(self.neck(self.backbone(x)))
         cls_logits = torch.cat([c.flatten(2) for c, _ in levels], dim=2).transpose(1, 2)
         distances = torch.cat([r.flatten(2) for _, r in levels], dim=2).transpose(1, 2)

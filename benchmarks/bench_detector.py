@@ -1,0 +1,137 @@
+"""Detector throughput: training crops/s (data pipeline alone, and with the model's forward + backward +
+optimizer step), and inference crops/s through ``detect`` at the demo (320) and paper (1280) input sizes.
+
+The frames are procedural (dark rectangles on green, ~20 people per frame), cut into the SAHI grid once; the
+cache build itself is not timed. On a machine with CUDA the inference figures are repeated on the GPU.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from synloc_exp.detector.data import WindowDataset, build_window_cache, collate
+from synloc_exp.detector.inference import detect
+from synloc_exp.detector.loss import DetectionLoss
+from synloc_exp.detector.net import YOLODetector
+
+# (label, frame width, height, slice = input size, detector preset)
+SCALES = [("demo", 960, 540, 320, "n"), ("paper", 3840, 2160, 1280, "l")]
+
+
+def write_frames(root: Path, width: int, height: int, count: int = 2, seed: int = 0) -> Path:
+    """A SynLoc-layout split ``train`` of ``count`` procedural frames."""
+    from synloc_exp.data import write_annotations
+
+    rng = np.random.default_rng(seed)
+    (root / "train").mkdir(parents=True, exist_ok=True)
+    images, annotations = [], []
+    poly = [0.0, 1.0] + [0.0] * 7
+    for i in range(count):
+        frame = np.empty((height, width, 3), np.uint8)
+        frame[:] = (40, 140, 50)
+        for _ in range(20):
+            h = int(rng.uniform(0.02, 0.15) * height)
+            w = max(2, int(h * 0.4))
+            x, y = int(rng.uniform(0, width - w)), int(rng.uniform(0, height - h))
+            frame[y : y + h, x : x + w] = rng.integers(0, 255, 3)
+            annotations.append(
+                {
+                    "id": len(annotations) + 1,
+                    "image_id": i + 1,
+                    "category_id": 1,
+                    "bbox": [x, y, w, h],
+                    "keypoints": [x + w / 2, y + h / 2, 2, x + w / 2, y + h, 2],
+                    "position_on_pitch": [0.0, 0.0],
+                }
+            )
+        name = f"{i:06d}.jpg"
+        cv2.imwrite(str(root / "train" / name), frame)
+        images.append(
+            {
+                "id": i + 1,
+                "file_name": name,
+                "width": width,
+                "height": height,
+                "camera_matrix": [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 10.0]],
+                "dist_poly": poly,
+                "undist_poly": poly,
+            }
+        )
+    write_annotations(root / "annotations" / "train.json", {"images": images, "annotations": annotations})
+    return root
+
+
+def timed(fn, repeats: int) -> float:
+    """Seconds per call of ``fn`` after one warm-up call."""
+    fn()
+    start = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    return (time.perf_counter() - start) / repeats
+
+
+def train_step_rate(dataset: WindowDataset, net: YOLODetector, batch_size: int = 8) -> float:
+    """Crops/s of one optimizer step (forward, loss with assignment, backward, AdamW) on a fixed batch."""
+    batch = collate([dataset[i] for i in range(batch_size)])
+    criterion = DetectionLoss()
+    optimizer = torch.optim.AdamW(net.parameters(), lr=1e-3)
+    net.train()
+
+    def step():
+        out = net(batch["images"])
+        loss = criterion(
+            out, batch["gt_boxes"], batch["gt_labels"], batch["gt_mask"], batch["ignore_boxes"], batch["ignore_mask"]
+        )
+        optimizer.zero_grad()
+        loss["loss"].backward()
+        optimizer.step()
+
+    return batch_size / timed(step, 3)
+
+
+def detect_rate(net: YOLODetector, crops: list[np.ndarray], size: int, batch_size: int, repeats: int) -> float:
+    """Crops/s of ``detect`` (letterbox, forward, decode, NMS) over ``crops``."""
+
+    def call():
+        detect(net, crops, size, batch_size=batch_size)
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+
+    return len(crops) / timed(call, repeats)
+
+
+def bench_scale(report, tmp: Path, label: str, width: int, height: int, size: int, preset: str) -> None:
+    root = write_frames(tmp / label, width, height)
+    folder = build_window_cache(root, "train", tmp / "cache", "sahi_crops", size, size, 0.2)
+    dataset = WindowDataset(folder, size, train=True)
+    n = len(dataset)
+    per_crop = timed(lambda: [dataset[i] for i in range(n)], 1) / n
+    report(f"train data pipeline {label} {size}px (decode + augment)", 1 / per_crop, "crops/s")
+    net = YOLODetector.from_preset(preset)
+    crops = [dataset.load(i)[0] for i in range(min(n, 8))]
+    if label == "demo":
+        rate = train_step_rate(dataset, net)
+        report(f"train step yolo_{preset} {size}px, batch 8 (fwd+loss+bwd+AdamW)", rate, "crops/s")
+        report(f"inference yolo_{preset} {size}px, batch 8 (detect)", detect_rate(net, crops, size, 8, 3), "crops/s")
+    else:
+        for name in ("n", preset):
+            model = YOLODetector.from_preset(name)
+            rate = detect_rate(model, crops[:1], size, 1, 1)
+            report(f"inference yolo_{name} {size}px, batch 1 (detect)", rate, "crops/s")
+    if torch.cuda.is_available():
+        model = YOLODetector.from_preset(preset).cuda()
+        rate = detect_rate(model, (crops * 4)[:32], size, 16, 3)
+        report(f"inference yolo_{preset} {size}px on cuda, batch 16 (detect)", rate, "crops/s")
+
+
+def run(report) -> None:
+    torch.manual_seed(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        for scale in SCALES:
+            bench_scale(report, Path(tmp), *scale)
