@@ -35,7 +35,6 @@ BOX_METRIC_NAMES = {
     "ARm": "box_AR_M",
     "ARl": "box_AR_L",
 }
-# Keys of the detector and pose nodes that only matter at inference: changing them retrains nothing.
 # Dotted keys of the detector and pose nodes that do not change the trained weights: inference settings and
 # data-loader throughput knobs. Changing them retrains nothing.
 NOT_TRAINING = ("inference", "data.num_workers", "data.val_batch_size")
@@ -292,5 +291,9 @@ def run(cfg: DictConfig, tracker) -> dict[str, float]:
         for s in cache.results
     ]
     tracker.set_tags({f"stage.{s['stage']}": s["key"] for s in stages})
+    # Training runs are children of the experiment that built them; later experiments point to them.
+    tracker.set_tags(
+        {f"stage.{s.name}.run_id": read_json(s["run"])["run_id"] for s in cache.results if "run" in s.outputs}
+    )
     log_experiment(cfg, tracker, root, predictions, evaluation, stages, out_dir)
     return evaluation["metrics"] | {"threshold": evaluation["threshold"]}
