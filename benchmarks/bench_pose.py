@@ -1,8 +1,10 @@
 """Pose model throughput: training crops/s (data pipeline alone, and with the model), and batched
 inference against one crop at a time, at the demo recipe's size (RTMPose-t, 96x128 input).
 
-Runs on a small temporary SynLoc-format split of random 960x540 frames (the crop cache is built once in
-the temporary folder, as training does, and is not part of the timings).
+The model runs on one intra-op thread (``pose.num_threads: 1`` of the demo recipe): on this shared
+2-core machine two threads were 5-10x slower. Runs on a small temporary SynLoc-format split of random
+960x540 frames (the crop cache is built once in the temporary folder, as training does, and is not part
+of the timings).
 """
 
 from __future__ import annotations
@@ -83,6 +85,13 @@ def _rate(fn, items: int, repeats: int = 3) -> float:
 
 
 def run(report) -> None:
+    from synloc_exp.pose.train import torch_threads
+
+    with torch_threads(1):
+        _run(report)
+
+
+def _run(report) -> None:
     rng = np.random.default_rng(0)
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
@@ -114,7 +123,8 @@ def run(report) -> None:
                 optimizer.step()
                 module.on_train_batch_end(None, batch, 0)
 
-        report("train step incl. EMA (RTMPose-t 96x128, batch 32)", _rate(train_steps, 64, repeats=2), "crops/s")
+        rate = _rate(train_steps, 64, repeats=2)
+        report("train step incl. EMA (RTMPose-t 96x128, batch 32, 1 thread)", rate, "crops/s")
 
         frames = [dataset[i]["image"] for i in range(4)]
         frame_boxes = boxes[:4]
@@ -122,6 +132,6 @@ def run(report) -> None:
         net.eval()
         batched = _rate(lambda: estimate(net, frames, frame_boxes, batch_size=64), n)
         single = _rate(lambda: estimate(net, frames[:1], [frame_boxes[0]], batch_size=1), len(frame_boxes[0]), 2)
-        report("inference batched (64 crops / pass, flip test)", batched, "crops/s")
-        report("inference one crop at a time (flip test)", single, "crops/s")
+        report("inference batched (64 crops / pass, flip test, 1 thread)", batched, "crops/s")
+        report("inference one crop at a time (flip test, 1 thread)", single, "crops/s")
         report("inference batched vs one at a time", batched / single, "x")

@@ -47,6 +47,14 @@ def test_x_preset_matches_rtmpose_x_layout():
     assert tuple(net.state_dict()["stage4.1.conv2.conv.weight"].shape) == (1280, 2560, 1, 1)
 
 
+def test_stages_after_the_last_output_are_not_built():
+    net = CSPNeXt.from_preset("t", out_indices=(2, 3))
+    assert net.layers == ["stem", "stage1", "stage2", "stage3"] and net.out_channels == [96, 192]
+    with torch.no_grad():
+        outs = net.eval()(torch.zeros(1, 3, 64, 64))
+    assert [o.shape[1] for o in outs] == [96, 192]
+
+
 def test_last_stage_has_no_identity_and_others_do():
     net = CSPNeXt.from_preset("t")
     assert net.stage1[-1].blocks[0].add_identity

@@ -47,6 +47,17 @@ def test_rtmpose_sides_that_are_multiples_of_16():
     assert x.shape == (1, 2, 96) and y.shape == (1, 2, 128)
 
 
+def test_rtmpose_on_the_stride_16_map_drops_the_last_stage():
+    net = RTMPose(input_size=(64, 96), feature_stride=16).eval()
+    assert net.backbone.layers == ["stem", "stage1", "stage2", "stage3"] and not hasattr(net.backbone, "stage4")
+    assert net.head.in_featuremap_size == (4, 6) and net.head.final_layer.in_channels == 192
+    with torch.no_grad():
+        x, y = net(torch.rand(1, 3, 96, 64) * 255)
+    assert x.shape == (1, 2, 128) and y.shape == (1, 2, 192)
+    with pytest.raises(ValueError, match="feature_stride"):
+        RTMPose(feature_stride=4)
+
+
 def test_rtmpose_rejects_wrong_input_size():
     with pytest.raises(ValueError, match="multiples of 16"):
         RTMPose(input_size=(100, 128))

@@ -181,6 +181,7 @@ class CSPNeXt(nn.Module):
         deepen_factor: blocks per stage are ``max(round(n * deepen_factor), 1)``.
         widen_factor: channels are ``int(c * widen_factor)``.
         out_indices: which maps to return; 0 is the stem (stride 2), i the i-th stage (stride 2**(i+1)).
+            Stages after the largest index are not built.
         expand_ratio: hidden width of each CSP layer relative to its output.
         channel_attention: the channel attention of each CSP layer (RTMDet/RTMPose use it).
         spp_kernel_sizes: max-pool sizes of the last stage's SPP bottleneck.
@@ -225,7 +226,8 @@ class CSPNeXt(nn.Module):
         )
         self.layers = ["stem"]
         channels = [stem_out]
-        for i, (c_in, c_out, n, add_identity, use_spp) in enumerate(setting):
+        # Stages after the last requested output would never be run: they are not built.
+        for i, (c_in, c_out, n, add_identity, use_spp) in enumerate(setting[: max(out_indices)]):
             c_in, c_out = int(c_in * widen_factor), int(c_out * widen_factor)
             blocks: list[nn.Module] = [ConvModule(c_in, c_out, 3, stride=2)]
             if use_spp:

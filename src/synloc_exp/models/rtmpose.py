@@ -17,13 +17,13 @@ from synloc_exp.models.rtmcc import RTMCCHead
 
 MEAN_RGB = (123.675, 116.28, 103.53)
 STD_RGB = (58.395, 57.12, 57.375)
-STRIDE = 32
+STAGE_OF_STRIDE = {8: 2, 16: 3, 32: 4}
 
 
-def featuremap_length(pixels: int) -> int:
-    """Length of the stride-32 map along an input side: five 3x3 stride-2 convs with padding 1 each give
-    ``ceil(n / 2)``, so ``ceil(pixels / 32)`` (sides that are multiples of 16, such as 48, are allowed)."""
-    return -(-pixels // STRIDE)
+def featuremap_length(pixels: int, stride: int = 32) -> int:
+    """Length of the head's feature map along an input side: every 3x3 stride-2 conv with padding 1 gives
+    ``ceil(n / 2)``, so ``ceil(pixels / stride)`` (sides that are multiples of 16, such as 48, are allowed)."""
+    return -(-pixels // stride)
 
 
 class RTMPose(nn.Module):
@@ -36,6 +36,10 @@ class RTMPose(nn.Module):
         simcc_split_ratio: SimCC bins per pixel.
         hidden_dims, s, expansion_factor: the GAU block.
         expand_ratio, channel_attention: CSPNeXt's CSP layers.
+        feature_stride: the backbone map the head reads: 32 (RTMPose: the last stage) or 16 / 8 (an earlier
+            stage, the deeper stages dropped). The head sees ``K x (H / s) * (W / s)`` numbers per crop, so
+            at tiny inputs the stride-32 map leaves it almost no spatial information (4 values per keypoint
+            at 48x64); the CPU demo's small inputs read the stride-16 map instead.
 
     ``forward((B, 3, H, W) float RGB 0..255) -> (logits_x (B, K, W * split), logits_y (B, K, H * split))``.
     """
@@ -52,8 +56,11 @@ class RTMPose(nn.Module):
         expansion_factor: float = 2.0,
         expand_ratio: float = 0.5,
         channel_attention: bool = True,
+        feature_stride: int = 32,
     ) -> None:
         super().__init__()
+        if feature_stride not in STAGE_OF_STRIDE:
+            raise ValueError(f"RTMPose: feature_stride must be one of {sorted(STAGE_OF_STRIDE)}, got {feature_stride}")
         w, h = int(input_size[0]), int(input_size[1])
         if w % 16 or h % 16 or w <= 0 or h <= 0:
             raise ValueError(f"RTMPose: input_size (w, h) must be positive multiples of 16, got {input_size}")
@@ -70,6 +77,7 @@ class RTMPose(nn.Module):
             "expansion_factor": float(expansion_factor),
             "expand_ratio": float(expand_ratio),
             "channel_attention": bool(channel_attention),
+            "feature_stride": int(feature_stride),
         }
         self.num_keypoints = num_keypoints
         self.simcc_split_ratio = float(simcc_split_ratio)
@@ -77,7 +85,7 @@ class RTMPose(nn.Module):
             arch="P5",
             deepen_factor=deepen_factor,
             widen_factor=widen_factor,
-            out_indices=(4,),
+            out_indices=(STAGE_OF_STRIDE[feature_stride],),
             expand_ratio=expand_ratio,
             channel_attention=channel_attention,
         )
@@ -85,7 +93,7 @@ class RTMPose(nn.Module):
             in_channels=self.backbone.out_channels[-1],
             num_keypoints=num_keypoints,
             input_size=self.input_size,
-            in_featuremap_size=(featuremap_length(w), featuremap_length(h)),
+            in_featuremap_size=(featuremap_length(w, feature_stride), featuremap_length(h, feature_stride)),
             simcc_split_ratio=simcc_split_ratio,
             hidden_dims=hidden_dims,
             s=s,

@@ -8,9 +8,11 @@ never leaves a truncated ``last.ckpt`` behind.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +37,25 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path) as tmp:
             torch.save(checkpoint, tmp)
+
+
+@contextlib.contextmanager
+def torch_threads(num_threads: int | None) -> Iterator[None]:
+    """Run the block with ``num_threads`` intra-op threads (None: leave torch's setting).
+
+    On a small machine shared with other work, one thread per training process is far faster than two:
+    measured on the 2-core demo machine under load, RTMPose-t 64x96 trained at ~110 crops/s with one thread
+    and ~8-15 crops/s with two (the threads wait on each other whenever one is descheduled).
+    """
+    if num_threads is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(num_threads))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _pose_cfg(cfg: DictConfig) -> DictConfig:
@@ -125,7 +146,8 @@ def train_pose(cfg: DictConfig, out_dir: Path, tracker) -> Path:
     if resume:
         log.info("resuming pose training from %s", resume)
     t0 = time.perf_counter()
-    trainer.fit(module, datamodule=datamodule, ckpt_path=str(resume) if resume else None)
+    with torch_threads(pose.get("num_threads")):
+        trainer.fit(module, datamodule=datamodule, ckpt_path=str(resume) if resume else None)
     wall = time.perf_counter() - t0
     if tracker is not None:
         tracker.log_metrics({"pose/train_wall_s": wall})
@@ -147,7 +169,8 @@ def evaluate_pose(cfg: DictConfig, checkpoint: Path, split: str, tracker=None) -
     trainer = instantiate(
         trainer_cfg, logger=False, callbacks=[], enable_checkpointing=False, default_root_dir=str(checkpoint.parent)
     )
-    results = trainer.test(module, datamodule=datamodule, verbose=False)[0]
+    with torch_threads(_pose_cfg(cfg).get("num_threads")):
+        results = trainer.test(module, datamodule=datamodule, verbose=False)[0]
     metrics = {f"{split}/{k.removeprefix('test/')}": float(v) for k, v in results.items()}
     if tracker is not None:
         tracker.log_metrics(metrics)
