@@ -37,7 +37,8 @@ BOX_METRIC_NAMES = {
 }
 # Dotted keys of the detector and pose nodes that do not change the trained weights: inference settings and
 # data-loader throughput knobs. Changing them retrains nothing.
-NOT_TRAINING = ("inference", "data.num_workers", "data.val_batch_size")
+# ``epochs_by_domain`` is seen through the resolved ``epochs``.
+NOT_TRAINING = ("inference", "data.num_workers", "data.val_batch_size", "epochs_by_domain")
 # Pipeline keys that change how fast results come, not what they are.
 RUNTIME_ONLY = ("num_workers", "device", "frames_per_batch", "detector_batch_size", "pose_batch_size")
 
