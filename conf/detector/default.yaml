@@ -4,11 +4,11 @@
 defaults: [yolo_n, _self_]
 name: demo_yolo_n
 input_size: 320
-# A frame gives 8 SAHI crops, each as costly as a whole letterboxed frame: 3 crop epochs already process
-# 2.4x the pixels of 10 full-frame epochs, and keep the demo ablation within its 45 minutes on 2 cores.
+# A frame gives 8 SAHI crops, each as costly as a whole letterboxed frame: 2 crop epochs already process
+# 1.6x the pixels of 10 full-frame epochs, and keep the demo ablation within its budget on 2 cores.
 epochs_by_domain:
   full: 10
-  sahi_crops: 3
+  sahi_crops: 2
 epochs: ${.epochs_by_domain.${.train_domain}}
 batch_size: 16
 
