@@ -20,6 +20,7 @@ net:
   hidden_dims: 256
   s: 128
   expansion_factor: 2.0
+  feature_stride: 32       # the backbone map the head reads (RTMPose: 32, the last stage)
 
 module:
   _target_: synloc_exp.pose.module.PoseModule
