@@ -17,6 +17,9 @@ clipped box is at least ``min_size`` pixels wide and tall. A person cut harder b
 (its clipped box): anchors inside it are left out of the classification loss and detections on it are
 neither matches nor false positives in the evaluation (COCO ``iscrowd=1``). The default 0.25 drops
 slivers (an arm or a leg) whose box says nothing about the person; SAHI's ``slice_coco`` drops below 0.1.
+The cache applies the rule in frame pixels; the training augmentations apply it again, in network-input
+pixels, to the canvas edges they create, so a person shrunk below ``min_size`` input pixels (a far-field
+player in a 3x-downsampled whole frame) is an ignore region rather than a positive nobody can learn.
 """
 
 from __future__ import annotations

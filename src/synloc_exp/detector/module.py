@@ -120,6 +120,7 @@ class DetectorModule(L.LightningModule):
         self.log("train/loss_cls", losses["loss_cls"], on_step=True, on_epoch=True, batch_size=size)
         self.log("train/loss_box", losses["loss_box"], on_step=True, on_epoch=True, batch_size=size)
         self.log("train/num_fg", losses["num_fg"].float() / size, on_step=False, on_epoch=True, batch_size=size)
+        self.log("train/lr", self.optimizers().param_groups[0]["lr"], on_step=True, on_epoch=False, batch_size=size)
         return losses["loss"]
 
     @torch.no_grad()
