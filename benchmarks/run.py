@@ -32,8 +32,10 @@ def main(names: list[str]) -> int:
         files = [f for f in files if any(n in f.stem for n in names)]
     import torch
 
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
-          f"threads {torch.get_num_threads()}, cuda {torch.cuda.is_available()}")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+        f"threads {torch.get_num_threads()}, cuda {torch.cuda.is_available()}"
+    )
     rows, failures = [], 0
     for path in files:
         area = path.stem.removeprefix("bench_")

@@ -7,7 +7,6 @@ import os
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 from mlflow.tracking import MlflowClient
@@ -17,11 +16,20 @@ ARMS = {"C", "B1", "B2", "A1", "A2", "GT", "bbox_bottom"}
 
 def _run(args, tmp_path, timeout):
     env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'mlflow.db'}"}
-    overrides = [f"paths.data_dir={tmp_path / 'data'}", f"paths.cache_dir={tmp_path / 'cache'}",
-                 f"paths.outputs_dir={tmp_path / 'outputs'}"]
+    overrides = [
+        f"paths.data_dir={tmp_path / 'data'}",
+        f"paths.cache_dir={tmp_path / 'cache'}",
+        f"paths.outputs_dir={tmp_path / 'outputs'}",
+    ]
     start = time.perf_counter()
-    done = subprocess.run([sys.executable, "-m", "synloc_exp", *args, *overrides], cwd=tmp_path, env=env,
-                          capture_output=True, text=True, timeout=timeout)
+    done = subprocess.run(
+        [sys.executable, "-m", "synloc_exp", *args, *overrides],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-5000:]
     return time.perf_counter() - start
 
