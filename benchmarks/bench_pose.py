@@ -85,7 +85,7 @@ def _rate(fn, items: int, repeats: int = 3) -> float:
 
 
 def run(report) -> None:
-    from synloc_exp.pose.train import torch_threads
+    from synloc_exp.training import torch_threads
 
     with torch_threads(1):
         _run(report)

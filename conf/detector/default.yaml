@@ -4,11 +4,12 @@
 defaults: [yolo_n, _self_]
 name: demo_yolo_n
 input_size: 320
-# A frame gives 8 SAHI crops, each as costly as a whole letterboxed frame: 2 crop epochs already process
-# 1.6x the pixels of 10 full-frame epochs, and keep the demo ablation within its budget on 2 cores.
+# A frame gives 8 SAHI crops, each as costly as a whole letterboxed frame: 4 crop epochs (600 steps of 16)
+# and 24 full-frame epochs (456 steps) take about 10 and 8 minutes on the 2-core demo machine (measured idle:
+# 1.0 step/s), which keeps the demo ablation within its 45-minute budget.
 epochs_by_domain:
-  full: 10
-  sahi_crops: 2
+  full: 24
+  sahi_crops: 4
 epochs: ${.epochs_by_domain.${.train_domain}}
 batch_size: 16
 

@@ -1,5 +1,5 @@
 # The CPU demo recipe (the group default): RTMPose-t at 64x96 on the synthetic 960x540 frames, trained from
-# scratch in about 5 minutes on one core of the 2-core demo machine (the data loader takes the other).
+# scratch in about 10 minutes on one core of the 2-core demo machine (the data loader takes the other).
 # The demo's people are 10-30 px tall, so a 64x96 crop already upsamples them; at such inputs the
 # stride-32 map leaves the head 6 numbers per keypoint and it learns no localization in minutes (measured:
 # 1.2-1.3 px errors, the box-relative mean), so the head reads the stride-16 map (24 per keypoint).
@@ -31,5 +31,5 @@ data:
     dropout_prob: 0.2
 
 trainer:
-  max_epochs: 8
+  max_epochs: 16
   check_val_every_n_epoch: 4
