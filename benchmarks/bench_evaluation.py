@@ -21,22 +21,11 @@ from pathlib import Path
 import numpy as np
 
 from synloc_exp.evaluation import evaluate_locsim
+from synloc_exp.evaluation.locsim import DEVKIT_STATS_INDEX
 
 ROOT = Path(__file__).resolve().parents[1]
 DEVKIT_PYTHON = Path(os.environ.get("SYNLOC_DEVKIT_PYTHON", "/tmp/venv-devkit/bin/python"))
 N_IMAGES, N_PEOPLE, N_DETECTIONS = 2000, 20, 30
-# Devkit stats index of each of our keys (12 COCO values, then precision, recall, F1, threshold, frame acc.).
-DEVKIT_INDEX = {
-    "map_locsim": 0,
-    "ap50_locsim": 1,
-    "ap75_locsim": 2,
-    "ar_locsim": 8,
-    "precision": 12,
-    "recall": 13,
-    "f1": 14,
-    "score_threshold": 15,
-    "frame_accuracy": 16,
-}
 
 
 def synthetic_case(seed: int = 0) -> tuple[dict, list[dict]]:
@@ -134,5 +123,5 @@ def run(report) -> None:
         return
     report(f"devkit LocSimCOCOeval {case} tau=1", reference["seconds"], "s")
     report("speed-up over the devkit, tau=1", reference["seconds"] / ours_s, "x")
-    diff = max(abs(ours[k] - reference["stats"][i]) for k, i in DEVKIT_INDEX.items())
+    diff = max(abs(ours[k] - reference["stats"][i]) for k, i in DEVKIT_STATS_INDEX.items())
     report("max |ours - devkit| over the stats, tau=1", diff, "abs")

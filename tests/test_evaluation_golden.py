@@ -15,23 +15,12 @@ import numpy as np
 import pytest
 
 from synloc_exp.evaluation import evaluate_bbox_surrogate, evaluate_boxes, evaluate_locsim
+from synloc_exp.evaluation.locsim import DEVKIT_STATS_INDEX
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "locsim"
 GT_PATH = FIXTURES / "gt.json"
 CASES = json.loads((FIXTURES / "cases.json").read_text())["cases"]
 LOCSIM_CASES = [c for c in CASES if "stats" in c]
-# Our keys -> index in the devkit's stats (12 COCO values, then precision, recall, F1, threshold, frame acc.).
-DEVKIT_INDEX = {
-    "map_locsim": 0,
-    "ap50_locsim": 1,
-    "ap75_locsim": 2,
-    "ar_locsim": 8,
-    "precision": 12,
-    "recall": 13,
-    "f1": 14,
-    "score_threshold": 15,
-    "frame_accuracy": 16,
-}
 
 
 def _evaluate(case, gt, backend):
@@ -70,7 +59,7 @@ def test_the_fixtures_cover_the_required_cases():
 @pytest.mark.parametrize("case", LOCSIM_CASES, ids=[c["name"] for c in LOCSIM_CASES])
 def test_locsim_equals_the_devkit(case, backend):
     ours = _evaluate(case, str(GT_PATH), backend)
-    expected = {key: case["stats"][i] for key, i in DEVKIT_INDEX.items()}
+    expected = {key: case["stats"][i] for key, i in DEVKIT_STATS_INDEX.items()}
     for key, value in expected.items():
         np.testing.assert_allclose(ours[key], value, rtol=0, atol=_tolerance(case), equal_nan=True, err_msg=key)
 

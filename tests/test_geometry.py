@@ -11,6 +11,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
+from synloc_exp.data.arenas import EXAMPLE_LENS
 from synloc_exp.geometry import (
     camera_depth,
     camera_from_lens,
@@ -26,18 +27,6 @@ from synloc_exp.geometry import (
 
 GOLDEN = json.loads((Path(__file__).resolve().parent / "fixtures" / "geometry" / "devkit_cases.json").read_text())
 CASES = GOLDEN["cases"]
-# lens.json of the devkit's example scene; the golden cases scale its polynomial by 0.85..1.2.
-EXAMPLE_LENS = {
-    "dist_poly": [
-        -0.044636843695927075,
-        -2.3318445118889244,
-        -0.009093617311161777,
-        0.00046133422394861,
-        -3.242801627556576e-05,
-    ],
-    "sensor_width": 36.0,
-    "pixel_width": 1,
-}
 W, H = 3840, 2160
 # Normalized radius of a 16:9 frame's corner: the lens field the images actually use.
 CORNER = float(np.hypot(0.5, 0.5 * 9 / 16))

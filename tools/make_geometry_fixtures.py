@@ -21,19 +21,10 @@ import numpy as np
 import sskit
 import torch
 
+# lens.json of the devkit's example scene (data only; no synloc_exp code is used to make the fixture).
+from synloc_exp.data.arenas import EXAMPLE_LENS
+
 OUT = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "geometry" / "devkit_cases.json"
-# lens.json of the devkit's example scene (sensor mm -> degrees, negated, lowest power first).
-EXAMPLE_LENS = {
-    "dist_poly": [
-        -0.044636843695927075,
-        -2.3318445118889244,
-        -0.009093617311161777,
-        0.00046133422394861,
-        -3.242801627556576e-05,
-    ],
-    "sensor_width": 36.0,
-    "pixel_width": 1,
-}
 SIZES = [(3840, 2160), (1920, 1080), (960, 540)]
 CASES = 8
 POINTS = 24

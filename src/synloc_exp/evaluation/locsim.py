@@ -54,6 +54,19 @@ LOCSIM_KEYS = (
     "num_gt",
     "num_detections",
 )
+# Our keys -> their index in the devkit's ``stats`` list (12 COCO values, then precision, recall, F1,
+# threshold and frame accuracy), for comparing against the devkit's output.
+DEVKIT_STATS_INDEX = {
+    "map_locsim": 0,
+    "ap50_locsim": 1,
+    "ap75_locsim": 2,
+    "ar_locsim": 8,
+    "precision": 12,
+    "recall": 13,
+    "f1": 14,
+    "score_threshold": 15,
+    "frame_accuracy": 16,
+}
 # The statistics a table or a run reports (the devkit's stats at the chosen threshold, and AP at 0.5 / 0.75).
 REPORTED_KEYS = (
     "map_locsim",
