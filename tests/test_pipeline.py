@@ -123,6 +123,41 @@ def test_sahi_windows_are_shifted_back_and_merged_into_one_box_per_person(datase
             assert len(boxes) <= len(truth) * 1.2
 
 
+class NoisyOracleLocalizer(OracleLocalizer):
+    """The oracle plus what a real detector also returns at a low threshold: around each true box, a
+    low-score box three times its size (a duplicate that NMS at IOU 0.5 removes)."""
+
+    def _detect(self, images, score_threshold):
+        out = []
+        for boxes, scores in super()._detect(images, score_threshold):
+            centre, size = (boxes[:, :2] + boxes[:, 2:]) / 2, boxes[:, 2:] - boxes[:, :2]
+            junk = np.concatenate([centre - 1.5 * size, centre + 1.5 * size], axis=1)
+            out.append((np.concatenate([boxes, junk]), np.concatenate([scores, np.full(len(junk), 0.06)])))
+        return out
+
+
+def _median_best_iou(dataset, detections):
+    best = []
+    for index, found in enumerate(detections):
+        truth = xywh_to_xyxy([a["bbox"] for a in dataset.annotations(index)])
+        best.append(_iou(truth, np.asarray(found["boxes"]).reshape(-1, 4)).max(1))
+    return float(np.median(np.concatenate(best)))
+
+
+def test_default_merge_keeps_true_boxes_among_low_score_duplicates(dataset):
+    # The default tiling merge (NMS/IOU, as SAHI below confidence 0.1) leaves each true box as it is;
+    # GREEDYNMM/IOS folds the low-score box that contains it into a union three times too large.
+    default = NoisyOracleLocalizer(dataset, _settings("sahi", full_frame_pass=False), num_workers=0, progress=False)
+    assert _median_best_iou(dataset, default.run_detection(dataset)) > 0.95
+    greedy = NoisyOracleLocalizer(
+        dataset,
+        _settings("sahi", merge_method="greedynmm", merge_metric="ios", full_frame_pass=False),
+        num_workers=0,
+        progress=False,
+    )
+    assert _median_best_iou(dataset, greedy.run_detection(dataset)) < 0.5
+
+
 def test_sahi_without_merging_keeps_the_duplicates(dataset):
     merged = OracleLocalizer(dataset, _settings("sahi", full_frame_pass=False), num_workers=0, progress=False)
     raw = OracleLocalizer(

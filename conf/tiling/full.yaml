@@ -11,10 +11,13 @@ coarse_score: 0.001
 steer_threshold: null
 delta: 5
 max_iter: 100
-# Merging across windows, as SAHI: greedynmm | nms | none, metric ios | iou. (SAHI silently switches to
-# NMS/IOU below confidence 0.1; this project never switches silently.)
-merge_method: greedynmm
-merge_metric: ios
+# Merging across windows: nms | greedynmm | none, metric iou | ios. NMS/IOU 0.5 is what SAHI itself runs at
+# a confidence below 0.1 (it switches silently; here the choice is explicit). The results keep low-score
+# boxes (score_threshold 0.05: the threshold is chosen later on val), and GREEDYNMM/IOS would fold every
+# low-score box that contains a true one into its union: measured on the demo, B1's box AP50 fell to 0.00.
+# SAHI's GREEDYNMM/IOS 0.5 default suits thresholds of 0.1 and above (a warning says so otherwise).
+merge_method: nms
+merge_metric: iou
 merge_threshold: 0.5
 # Detections kept per frame (the score threshold of the results is chosen on val by mAP-LocSim's best F1).
 score_threshold: 0.05

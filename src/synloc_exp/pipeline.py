@@ -44,8 +44,8 @@ class TilingSettings:
     steer_threshold: float | None = None
     delta: float = 5.0
     max_iter: int = 100
-    merge_method: str = "greedynmm"
-    merge_metric: str = "ios"
+    merge_method: str = "nms"
+    merge_metric: str = "iou"
     merge_threshold: float = 0.5
     score_threshold: float = 0.05
     max_detections: int = 100
@@ -53,6 +53,13 @@ class TilingSettings:
     def __post_init__(self):
         if self.strategy not in STRATEGIES:
             raise ValueError(f"tiling.strategy must be one of {STRATEGIES}, got {self.strategy!r}")
+        if self.merge_method == "greedynmm" and self.score_threshold < 0.1 and self.strategy in ("sahi", "baat"):
+            log.warning(
+                "tiling.merge_method=greedynmm with tiling.score_threshold=%g: boxes below 0.1 get merged into the "
+                "union of the true boxes they overlap (SAHI switches to nms/iou below 0.1); consider "
+                "tiling.merge_method=nms tiling.merge_metric=iou",
+                self.score_threshold,
+            )
 
 
 @dataclass
