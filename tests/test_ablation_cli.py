@@ -78,3 +78,31 @@ def test_one_experiment_at_smoke_scale_through_the_cli(tmp_path):
     assert (tmp_path / "run" / "submission_test.zip").is_file()
     result = json.loads((tmp_path / "run" / "result.json").read_text())
     assert result["experiment"] == "A1" and 0.0 <= result["metrics"]["test/map_locsim"] <= 1.0
+
+
+def test_localize_then_evaluate_through_the_cli(tmp_path):
+    # The localizer's documented commands; the models come from the stage cache (trained here at smoke scale,
+    # too briefly to score above the default 0.05, hence every box is kept).
+    predictions = tmp_path / "predictions_test.json"
+    _run(
+        [
+            "task=localize",
+            "tiling=baat",
+            "split=test",
+            "scale=smoke",
+            "tiling.score_threshold=0",
+            f"task.predictions={predictions}",
+        ],
+        tmp_path,
+        timeout=600,
+    )
+    results = json.loads(predictions.read_text())
+    assert results and {"image_id", "score", "bbox", "keypoints", "position_on_pitch"} <= set(results[0])
+    run_dir = tmp_path / "evaluate"
+    _run(
+        ["task=evaluate", f"task.predictions={predictions}", "split=test", "scale=smoke", f"hydra.run.dir={run_dir}"],
+        tmp_path,
+        timeout=300,
+    )
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert 0.0 <= metrics["locsim_tau1/map_locsim"] <= 1.0 and "box/AP50" in metrics

@@ -3,6 +3,7 @@ batched estimation, a training step that lowers the loss, metrics, and resuming 
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import cv2
@@ -306,7 +307,7 @@ def _stage_cfg(root: Path, tmp: Path, epochs: int):
     )
 
 
-def test_train_pose_resumes_from_last_checkpoint(fake_root, tmp_path):
+def test_train_pose_resumes_from_last_checkpoint(fake_root, tmp_path, caplog):
     from synloc_exp.pose.inference import load_pose_net
     from synloc_exp.pose.train import evaluate_pose, train_pose
     from synloc_exp.tracking import NullTracker
@@ -316,10 +317,18 @@ def test_train_pose_resumes_from_last_checkpoint(fake_root, tmp_path):
     last = out / "checkpoints" / "last.ckpt"
     assert first.is_file() and last.is_file()
     state = torch.load(last, map_location="cpu", weights_only=True)
-    assert state["epoch"] == 0 and state["global_step"] == 3
-    train_pose(_stage_cfg(fake_root, tmp_path, 2), out, NullTracker())
+    assert state["loops"]["fit_loop"]["epoch_progress"]["current"]["processed"] == 1 and state["global_step"] == 3
+    with caplog.at_level(logging.INFO, logger="synloc_exp.training"):
+        train_pose(_stage_cfg(fake_root, tmp_path, 2), out, NullTracker())
+    assert any(f"resuming pose training from {last}" in m for m in caplog.messages)
     resumed = torch.load(last, map_location="cpu", weights_only=True)
-    assert resumed["epoch"] == 1 and resumed["global_step"] == 6
+    # Both epochs done, 3 steps each. (Lightning saves last.ckpt either at the last epoch's end, "epoch" 1,
+    # or again once the fit loop has counted it complete, "epoch" 2, depending on timing.)
+    assert resumed["loops"]["fit_loop"]["epoch_progress"]["current"]["processed"] == 2
+    assert resumed["global_step"] == 6
+    # Rerunning a finished training trains nothing and returns its checkpoint.
+    assert train_pose(_stage_cfg(fake_root, tmp_path, 2), out, NullTracker()).is_file()
+    assert torch.load(last, map_location="cpu", weights_only=True)["global_step"] == 6
     metrics = evaluate_pose(_stage_cfg(fake_root, tmp_path, 2), last, "val")
     assert {"val/world_err_median", "val/px_err_pelvis_median", "val/loss"} <= set(metrics)
     net = load_pose_net(last)

@@ -208,7 +208,9 @@ def model_stages(cfg: DictConfig, cache: StageCache, tracker, fingerprints):
 
 
 def required_splits(cfg: DictConfig) -> list[str]:
-    splits = list(cfg.task.splits)
+    """The splits a task reads (``task.splits`` of an experiment, ``task.split`` of one-split tasks) and the
+    training splits of the models it needs."""
+    splits = list(cfg.task.splits) if "splits" in cfg.task else [cfg.task.split]
     for node, needed in ((cfg.detector, needs_detector(cfg)), (cfg.pose, needs_pose(cfg))):
         if needed:
             splits += _train_splits(node)

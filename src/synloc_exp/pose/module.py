@@ -139,6 +139,8 @@ class PoseModule(L.LightningModule):
         self._epoch_crops = 0
 
     def on_train_epoch_end(self) -> None:
+        if getattr(self, "_epoch_start", None) is None:
+            return  # resumed from a checkpoint saved at this epoch's end: no epoch ran here
         seconds = time.perf_counter() - self._epoch_start
         self.log_dict({"train/epoch_s": seconds, "train/crops_per_s": self._epoch_crops / max(seconds, 1e-9)})
 
