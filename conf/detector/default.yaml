@@ -5,7 +5,7 @@ defaults: [yolo_n, _self_]
 name: demo_yolo_n
 input_size: 320
 # A frame gives 8 SAHI crops, each as costly as a whole letterboxed frame: 4 crop epochs (600 steps of 16)
-# and 24 full-frame epochs (456 steps) take about 10 and 8 minutes on the 2-core demo machine (measured idle:
+# and 24 full-frame epochs (456 steps) take 11.0 and 8.5 minutes on the 2-core demo machine (measured idle:
 # 1.0 step/s), which keeps the demo ablation within its 45-minute budget.
 epochs_by_domain:
   full: 24
