@@ -239,3 +239,12 @@ def test_tiny_untrained_models_end_to_end_give_scoreable_results(dataset, strate
     assert 0.0 <= stats["map_locsim"] <= 1.0
     boxes = evaluate_boxes(dataset.coco, results)
     assert -1.0 <= boxes["AP"] <= 1.0
+
+
+def test_baat_statistics_are_reported_when_no_window_grew():
+    from synloc_exp.pipeline import LocalizerStats
+
+    stats = LocalizerStats(frames=2, windows=16, window_area=16 * 100.0, baat_iterations=0, baat_seconds=0.002)
+    summary = stats.detection_summary()
+    assert summary["baat_iterations_per_frame"] == 0.0 and summary["baat_ms_per_frame"] == 1.0
+    assert "baat_iterations_per_frame" not in LocalizerStats(frames=2, windows=2).detection_summary()

@@ -85,7 +85,7 @@ class LocalizerStats:
             "detections_per_frame": self.detections / frames,
             "seconds": self.seconds["detect_decode"] + self.seconds["detect"],
         }
-        if self.baat_iterations:
+        if self.baat_seconds:  # BAAT ran (its iterations may be 0: no coarse box cut by a window)
             out["baat_iterations_per_frame"] = self.baat_iterations / frames
             out["baat_ms_per_frame"] = 1000 * self.baat_seconds / frames
         out["frames_per_second"] = self.frames / out["seconds"] if out["seconds"] else 0.0
