@@ -11,9 +11,9 @@ import tempfile
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
+from fake_frames import write_fake_split
 
 from synloc_exp.detector.data import WindowDataset, build_window_cache, collate
 from synloc_exp.detector.inference import detect
@@ -22,49 +22,6 @@ from synloc_exp.detector.net import YOLODetector
 
 # (label, frame width, height, slice = input size, detector preset)
 SCALES = [("demo", 960, 540, 320, "n"), ("paper", 3840, 2160, 1280, "l")]
-
-
-def write_frames(root: Path, width: int, height: int, count: int = 2, seed: int = 0) -> Path:
-    """A SynLoc-layout split ``train`` of ``count`` procedural frames."""
-    from synloc_exp.data import write_annotations
-
-    rng = np.random.default_rng(seed)
-    (root / "train").mkdir(parents=True, exist_ok=True)
-    images, annotations = [], []
-    poly = [0.0, 1.0] + [0.0] * 7
-    for i in range(count):
-        frame = np.empty((height, width, 3), np.uint8)
-        frame[:] = (40, 140, 50)
-        for _ in range(20):
-            h = int(rng.uniform(0.02, 0.15) * height)
-            w = max(2, int(h * 0.4))
-            x, y = int(rng.uniform(0, width - w)), int(rng.uniform(0, height - h))
-            frame[y : y + h, x : x + w] = rng.integers(0, 255, 3)
-            annotations.append(
-                {
-                    "id": len(annotations) + 1,
-                    "image_id": i + 1,
-                    "category_id": 1,
-                    "bbox": [x, y, w, h],
-                    "keypoints": [x + w / 2, y + h / 2, 2, x + w / 2, y + h, 2],
-                    "position_on_pitch": [0.0, 0.0],
-                }
-            )
-        name = f"{i:06d}.jpg"
-        cv2.imwrite(str(root / "train" / name), frame)
-        images.append(
-            {
-                "id": i + 1,
-                "file_name": name,
-                "width": width,
-                "height": height,
-                "camera_matrix": [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 10.0]],
-                "dist_poly": poly,
-                "undist_poly": poly,
-            }
-        )
-    write_annotations(root / "annotations" / "train.json", {"images": images, "annotations": annotations})
-    return root
 
 
 def timed(fn, repeats: int) -> float:
@@ -107,7 +64,8 @@ def detect_rate(net: YOLODetector, crops: list[np.ndarray], size: int, batch_siz
 
 
 def bench_scale(report, tmp: Path, label: str, width: int, height: int, size: int, preset: str) -> None:
-    root = write_frames(tmp / label, width, height)
+    root = tmp / label
+    write_fake_split(root, width, height, 2, 20, (0.02 * height, 0.15 * height), np.random.default_rng(0))
     folder = build_window_cache(root, "train", tmp / "cache", "sahi_crops", size, size, 0.2)
     dataset = WindowDataset(folder, size, train=True)
     n = len(dataset)

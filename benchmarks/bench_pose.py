@@ -14,11 +14,11 @@ import time
 from functools import partial
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
+from fake_frames import write_fake_split
 
-from synloc_exp.data import SynLocDataset, dataset_fingerprint, write_annotations
+from synloc_exp.data import SynLocDataset, dataset_fingerprint
 from synloc_exp.models.rtmpose import RTMPose
 from synloc_exp.pose.data import AugmentSettings, CropSettings, PoseCropDataset, build_crop_cache
 from synloc_exp.pose.inference import estimate
@@ -27,51 +27,6 @@ from synloc_exp.pose.module import PoseModule, parameter_groups
 INPUT_SIZE = (96, 128)
 FRAME_W, FRAME_H = 960, 540
 NUM_FRAMES, PEOPLE = 8, 16
-
-
-def _fake_split(root: Path, rng: np.random.Generator) -> list[np.ndarray]:
-    """Frames with coloured person-sized rectangles; annotations valid in the SynLoc format."""
-    (root / "train").mkdir(parents=True)
-    camera = np.concatenate([np.eye(3), [[0.0], [0.0], [10.0]]], axis=1)
-    poly = np.zeros(9)
-    poly[-2] = 1.0
-    images, annotations, boxes = [], [], []
-    for f in range(NUM_FRAMES):
-        frame = rng.integers(0, 255, (FRAME_H, FRAME_W, 3), dtype=np.uint8)
-        frame_boxes = []
-        for _ in range(PEOPLE):
-            h = float(rng.uniform(30, 90))
-            w = h * 0.4
-            x, y = float(rng.uniform(0, FRAME_W - w)), float(rng.uniform(0, FRAME_H - h))
-            cv2.rectangle(
-                frame, (int(x), int(y)), (int(x + w), int(y + h)), tuple(int(c) for c in rng.integers(0, 255, 3)), -1
-            )
-            frame_boxes.append([x, y, x + w, y + h])
-            annotations.append(
-                {
-                    "id": len(annotations) + 1,
-                    "image_id": f + 1,
-                    "category_id": 1,
-                    "bbox": [x, y, w, h],
-                    "keypoints": [x + w / 2, y + h / 2, 1, x + w / 2, y + h, 1],
-                    "position_on_pitch": [0.0, 0.0],
-                }
-            )
-        cv2.imwrite(str(root / "train" / f"{f + 1:06d}.jpg"), frame)
-        images.append(
-            {
-                "id": f + 1,
-                "file_name": f"{f + 1:06d}.jpg",
-                "width": FRAME_W,
-                "height": FRAME_H,
-                "camera_matrix": camera.tolist(),
-                "dist_poly": poly.tolist(),
-                "undist_poly": poly.tolist(),
-            }
-        )
-        boxes.append(np.array(frame_boxes))
-    write_annotations(root / "annotations" / "train.json", {"images": images, "annotations": annotations})
-    return boxes
 
 
 def _rate(fn, items: int, repeats: int = 3) -> float:
@@ -96,7 +51,7 @@ def _run(report) -> None:
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "data"
-        boxes = _fake_split(root, rng)
+        boxes = write_fake_split(root, FRAME_W, FRAME_H, NUM_FRAMES, PEOPLE, (30, 90), rng, noise_background=True)
         dataset = SynLocDataset(root, "train")
         cache = build_crop_cache(
             dataset, Path(tmp) / "cache", dataset_fingerprint(root, "train"), CropSettings(INPUT_SIZE)
