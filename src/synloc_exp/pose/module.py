@@ -117,6 +117,9 @@ class PoseModule(L.LightningModule):
             self.ema_net.requires_grad_(False)
         self.register_buffer("ema_steps", torch.zeros((), dtype=torch.int64))
         self._outputs: list[dict[str, np.ndarray]] = []
+        # Per-epoch throughput; no start time when resuming from a checkpoint saved at an epoch's end.
+        self._epoch_start: float | None = None
+        self._epoch_crops = 0
 
     @property
     def inference_net(self) -> nn.Module:
@@ -139,14 +142,14 @@ class PoseModule(L.LightningModule):
         self._epoch_crops = 0
 
     def on_train_epoch_end(self) -> None:
-        if getattr(self, "_epoch_start", None) is None:
+        if self._epoch_start is None:
             return  # resumed from a checkpoint saved at this epoch's end: no epoch ran here
         seconds = time.perf_counter() - self._epoch_start
         self.log_dict({"train/epoch_s": seconds, "train/crops_per_s": self._epoch_crops / max(seconds, 1e-9)})
 
     @torch.no_grad()
     def on_train_batch_end(self, outputs, batch, batch_idx: int) -> None:
-        self._epoch_crops = getattr(self, "_epoch_crops", 0) + len(batch["image"])
+        self._epoch_crops += len(batch["image"])
         if self.ema_net is None:
             return
         m = (1 - self.ema_momentum) * math.exp(-float(1 + self.ema_steps.item()) / self.ema_gamma)
