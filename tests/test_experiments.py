@@ -142,3 +142,17 @@ def test_throughput_settings_do_not_retrain():
     assert detector_spec(base, fingerprints) == detector_spec(tuned, fingerprints)
     assert pose_spec(base, fingerprints) == pose_spec(tuned, fingerprints)
     assert detector_spec(base, fingerprints) != detector_spec(compose(["+experiment=A1", "seed=1"]), fingerprints)
+
+
+def test_the_pose_decode_setting_reaches_validation_and_the_pipeline():
+    from synloc_exp.experiment import build_localizer, pose_spec
+
+    fingerprints = {"train": "t", "val": "v"}
+    base = compose(["+experiment=A1", "scale=paper"])
+    cfg = compose(["+experiment=A1", "scale=paper", "pose.inference.decode=expectation"])
+    assert base.pose.module.decode == "argmax"
+    assert cfg.pose.module.decode == "expectation" and cfg.pose.module.decode_beta == cfg.pose.module.loss_beta
+    localizer = build_localizer(cfg)
+    assert localizer.pose_decode == "expectation" and localizer.pose_decode_beta == cfg.pose.module.loss_beta
+    # validation picks the best epoch with it, so the pose stage is trained again
+    assert pose_spec(base, fingerprints) != pose_spec(cfg, fingerprints)

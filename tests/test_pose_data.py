@@ -217,6 +217,10 @@ def test_estimate_batches_across_frames_and_matches_single_crops(fake_root):
     xyxy = [np.concatenate([b[:, :2], b[:, :2] + b[:, 2:]], 1) for b in boxes]
     np.testing.assert_allclose(estimate(net, frames, xyxy)[0]["keypoints"], batched[0]["keypoints"], atol=1e-3)
     assert estimate(net, [frames[0]], [np.zeros((0, 4))])[0]["keypoints"].shape == (0, 2, 2)
+    expected = estimate(net, frames, boxes, batch_size=5, box_format="xywh", decode="expectation")
+    assert np.isfinite(expected[0]["keypoints"]).all()
+    assert not np.allclose(expected[0]["keypoints"], batched[0]["keypoints"], atol=1e-3)
+    np.testing.assert_array_equal(expected[0]["scores"], batched[0]["scores"])
 
 
 # ---- module ---------------------------------------------------------------------------------------------

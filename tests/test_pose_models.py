@@ -139,6 +139,43 @@ def test_decode_score_is_min_of_axis_maxima():
     assert kp.tolist() == [[[5.0, 10.0]]] and score.item() == pytest.approx(0.4)
 
 
+def _log_gaussian_logits(centre: float, bins: int, sigma: float) -> torch.Tensor:
+    # softmax(beta * logits) of these is a Gaussian around ``centre`` (no floor far from the peak).
+    b = torch.arange(bins, dtype=torch.float32)
+    return (1 - (b - centre) ** 2 / (2 * sigma**2)).reshape(1, 1, bins)
+
+
+def test_expectation_decode_resolves_below_a_bin():
+    # Peaks between bins 20 and 21 (x) and at 30.3 (y): argmax is off by up to half a bin, the expectation
+    # under softmax(beta * logits) finds the centre of a symmetric peak.
+    lx, ly = _log_gaussian_logits(20.5, 64, 6.0), _log_gaussian_logits(30.3, 64, 6.0)
+    argmax = SimCCCodec((32, 32)).decode(lx, ly)[0]
+    expected, score = SimCCCodec((32, 32), decode="expectation").decode(lx, ly)
+    assert (argmax * 2).tolist() in ([[[20.0, 30.0]]], [[[21.0, 30.0]]])
+    assert expected[0, 0, 0].item() * 2 == pytest.approx(20.5, abs=1e-3)
+    assert expected[0, 0, 1].item() * 2 == pytest.approx(30.3, abs=0.02)
+    assert score.item() == pytest.approx(min(lx.max(), ly.max()).item())
+
+
+def test_expectation_decode_of_labels_pulls_towards_the_centre_by_a_fraction_of_a_pixel():
+    # softmax(beta * label) keeps a floor of weight 1 on every bin (the peak has e^beta), so the mean of a label
+    # sits slightly towards the middle of the axis: at 64x96 by at most a quarter pixel, at the edges.
+    codec = SimCCCodec((64, 96), decode="expectation")
+    keypoints = torch.tensor([[[4.0, 4.0], [32.0, 48.0], [60.0, 92.0]]])
+    tx, ty, _ = codec.encode(keypoints, torch.ones(1, 3))
+    error = codec.decode(tx, ty)[0] - keypoints
+    assert error.abs().max() < 0.25
+    assert (error[0, 0] > 0.05).all() and (error[0, 2] < -0.05).all()
+    assert error[0, 1].abs().max() < 0.01
+
+
+def test_codec_rejects_unknown_decode():
+    with pytest.raises(ValueError, match="decode must be one of"):
+        SimCCCodec((32, 32), decode="soft")
+    with pytest.raises(ValueError, match="decode_beta must be positive"):
+        SimCCCodec((32, 32), decode="expectation", decode_beta=0)
+
+
 def test_kl_loss_is_zero_with_zero_gradient_at_target():
     codec = SimCCCodec((64, 96))
     tx, ty, w = codec.encode(torch.tensor([[[20.0, 30.0], [40.0, 80.0]]]), torch.ones(1, 2))

@@ -9,6 +9,9 @@ init_input_size: null    # that checkpoint's input (w, h) when it differs from i
 num_threads: null        # torch intra-op threads while training / testing; null: torch's default
 monitor: val/world_err_median
 monitor_mode: min
+inference:                 # how keypoints are read from the SimCC logits, at validation and in the pipeline
+  decode: argmax           # RTMPose's best bin; `expectation`: the mean bin under softmax(decode_beta * logits)
+  decode_beta: ${..module.loss_beta}
 
 net:
   _target_: synloc_exp.models.rtmpose.RTMPose
@@ -44,6 +47,8 @@ module:
   ema_gamma: 2000
   flip_test: true
   flip_indices: [0, 1]
+  decode: ${..inference.decode}
+  decode_beta: ${..inference.decode_beta}
 
 data:
   _target_: synloc_exp.pose.data.PoseDataModule

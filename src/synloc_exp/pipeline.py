@@ -146,7 +146,8 @@ class Localizer:
     """Runs one tiling strategy with a detector, the pose model on every box, and ray casting.
 
     ``detector`` is a ``YOLODetector`` (None for ``gt``); ``pose`` the pose network (None for the
-    ``bbox_bottom`` position, which needs no keypoints).
+    ``bbox_bottom`` position, which needs no keypoints); ``pose_decode`` and ``pose_decode_beta`` how its
+    keypoints are read from the logits (``pose.inference`` in the config).
     """
 
     def __init__(
@@ -159,6 +160,8 @@ class Localizer:
         detector_nms_iou: float = 0.65,
         detector_max_detections: int = 300,
         pose_batch_size: int = 64,
+        pose_decode: str = "argmax",
+        pose_decode_beta: float = 10.0,
         position: str = "keypoint",
         score_mode: str = "detection",
         frames_per_batch: int = 4,
@@ -178,6 +181,8 @@ class Localizer:
         self.detector_nms_iou = detector_nms_iou
         self.detector_max_detections = detector_max_detections
         self.pose_batch_size = pose_batch_size
+        self.pose_decode = pose_decode
+        self.pose_decode_beta = pose_decode_beta
         self.position = position
         self.score_mode = score_mode
         self.frames_per_batch = frames_per_batch
@@ -286,7 +291,14 @@ class Localizer:
         if self.pose is None:
             raise ValueError("pipeline.position='keypoint' needs a pose model")
 
-        found = estimate(self.pose, [f["image"] for f in frames], boxes, batch_size=self.pose_batch_size)
+        found = estimate(
+            self.pose,
+            [f["image"] for f in frames],
+            boxes,
+            batch_size=self.pose_batch_size,
+            decode=self.pose_decode,
+            decode_beta=self.pose_decode_beta,
+        )
         return [(f["keypoints"], f["scores"]) for f in found]
 
     def frame_results(

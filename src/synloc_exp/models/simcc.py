@@ -33,6 +33,9 @@ def simcc_sigma(input_size: Sequence[int]) -> tuple[float, float]:
     return (round(sx * size[0] / ref_w, 3), round(sy * size[1] / ref_h, 3))
 
 
+DECODE_MODES = ("argmax", "expectation")
+
+
 class SimCCCodec:
     """Encode keypoints as Gaussian SimCC labels and decode logits back to keypoints.
 
@@ -40,6 +43,11 @@ class SimCCCodec:
         input_size: (width, height) of the network input in pixels.
         sigma: label standard deviation (x, y) in bins; ``None`` picks :func:`simcc_sigma`.
         simcc_split_ratio: bins per pixel (2.0 in RTMPose).
+        decode: ``"argmax"`` (RTMPose: the best bin) or ``"expectation"``: the mean bin under the
+            distribution the loss trains, ``softmax(decode_beta * logits)``, which resolves below a bin. That
+            distribution keeps the labels' floor (weight 1 per bin against e^beta at the peak), so the mean
+            leans slightly towards the middle of the axis (at 64x96, under 0.25 px for a label at the edge).
+        decode_beta: the softmax temperature of ``"expectation"``; the loss's beta (10) matches training.
     """
 
     def __init__(
@@ -47,7 +55,15 @@ class SimCCCodec:
         input_size: Sequence[int],
         sigma: Sequence[float] | None = None,
         simcc_split_ratio: float = 2.0,
+        decode: str = "argmax",
+        decode_beta: float = 10.0,
     ) -> None:
+        if decode not in DECODE_MODES:
+            raise ValueError(f"SimCCCodec: decode must be one of {DECODE_MODES}, got {decode!r}")
+        if decode_beta <= 0:
+            raise ValueError(f"SimCCCodec: decode_beta must be positive, got {decode_beta}")
+        self.decode_mode = decode
+        self.decode_beta = float(decode_beta)
         self.input_size = (int(input_size[0]), int(input_size[1]))
         self.sigma = tuple(float(s) for s in (sigma if sigma is not None else simcc_sigma(self.input_size)))
         if len(self.sigma) != 2 or min(self.sigma) <= 0:
@@ -84,13 +100,23 @@ class SimCCCodec:
     def decode(self, logits_x: torch.Tensor, logits_y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """logits (N, K, Wb), (N, K, Hb) -> keypoints (N, K, 2) input pixels, scores (N, K).
 
-        Argmax per axis on the raw logits; the score is ``min(max_x, max_y)``; a keypoint with score <= 0 is
-        marked invalid by the score alone (its location is still the argmax).
+        The location per axis is the argmax bin of the raw logits, or with ``decode="expectation"`` the mean
+        bin under ``softmax(decode_beta * logits)``; the score is ``min(max_x, max_y)`` of the raw logits in
+        both modes; a keypoint with score <= 0 is marked invalid by the score alone (its location is kept).
         """
         max_x, idx_x = logits_x.max(dim=-1)
         max_y, idx_y = logits_y.max(dim=-1)
-        keypoints = torch.stack([idx_x, idx_y], dim=-1).to(torch.float32) / self.split
-        return keypoints, torch.minimum(max_x, max_y)
+        if self.decode_mode == "expectation":
+            location = torch.stack([self._expected_bin(logits_x), self._expected_bin(logits_y)], dim=-1)
+        else:
+            location = torch.stack([idx_x, idx_y], dim=-1).to(torch.float32)
+        return location / self.split, torch.minimum(max_x, max_y)
+
+    def _expected_bin(self, logits: torch.Tensor) -> torch.Tensor:
+        """(N, K, bins) logits -> (N, K) mean bin under ``softmax(decode_beta * logits)``."""
+        probs = torch.softmax(logits.float() * self.decode_beta, dim=-1)
+        bins = torch.arange(logits.shape[-1], dtype=torch.float32, device=logits.device)
+        return probs @ bins
 
 
 def flip_average(

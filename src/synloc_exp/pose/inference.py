@@ -60,6 +60,8 @@ def estimate(
     padding: float = 1.25,
     flip_indices: Sequence[int] = (0, 1),
     sigma: Sequence[float] | None = None,
+    decode: str = "argmax",
+    decode_beta: float = 10.0,
 ) -> list[dict[str, np.ndarray]]:
     """Keypoints of every box of every frame.
 
@@ -68,6 +70,8 @@ def estimate(
         frames: F images (H, W, 3) uint8 RGB.
         boxes: F arrays (N_f, 4) in ``box_format`` ("xyxy" or "xywh"), frame pixels.
         batch_size: crops per forward pass; crops of different frames share a pass.
+        decode, decode_beta: how keypoints are read from the logits (``"argmax"`` or ``"expectation"``,
+            :class:`~synloc_exp.models.simcc.SimCCCodec`).
 
     Returns F dicts: ``keypoints`` (N_f, K, 2) float64 frame pixels, ``scores`` (N_f, K) float32 SimCC
     confidences (``min`` of the x and y maxima; <= 0 means invalid).
@@ -77,7 +81,7 @@ def estimate(
     if box_format not in ("xyxy", "xywh"):
         raise ValueError(f"estimate: box_format must be 'xyxy' or 'xywh', got {box_format!r}")
     net = getattr(model, "inference_net", model)
-    codec = SimCCCodec(net.input_size, sigma, net.simcc_split_ratio)
+    codec = SimCCCodec(net.input_size, sigma, net.simcc_split_ratio, decode, decode_beta)
     device = next(net.parameters()).device
     was_training = net.training
     net.eval()

@@ -83,6 +83,8 @@ class PoseModule(L.LightningModule):
             ``ema_momentum=None`` disables the EMA.
         flip_test: average with the mirrored crop at validation / test / predict.
         flip_indices: keypoint permutation under a horizontal flip ([0, 1]: both are central).
+        decode, decode_beta: how validation / test read keypoints from the logits
+            (:class:`~synloc_exp.models.simcc.SimCCCodec`: ``"argmax"`` as RTMPose, or ``"expectation"``).
     """
 
     def __init__(
@@ -98,13 +100,15 @@ class PoseModule(L.LightningModule):
         ema_gamma: float = 2000.0,
         flip_test: bool = True,
         flip_indices: Sequence[int] = (0, 1),
+        decode: str = "argmax",
+        decode_beta: float = 10.0,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["net", "optimizer", "scheduler"])
         self.net = net
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
-        self.codec = SimCCCodec(net.input_size, sigma, net.simcc_split_ratio)
+        self.codec = SimCCCodec(net.input_size, sigma, net.simcc_split_ratio, decode, decode_beta)
         self.loss_fn = KLDiscretLoss(beta=loss_beta, label_softmax=label_softmax)
         self.no_decay_norm_bias = no_decay_norm_bias
         self.ema_momentum = ema_momentum
