@@ -53,7 +53,9 @@ def torch_threads(num_threads: int | None) -> Iterator[None]:
 
     On a small machine shared with other work, one thread per training process is far faster than two:
     measured on the 2-core demo machine under load, RTMPose-t 64x96 trained at ~110 crops/s with one thread
-    and ~8-15 crops/s with two (the threads wait on each other whenever one is descheduled).
+    and ~8-15 crops/s with two (the threads wait on each other whenever one is descheduled). On the same
+    machine idle, two threads are faster (an epoch of the demo pose recipe: 23 s against 33 s on one). The
+    count also changes the float arithmetic, so a recipe's trained model belongs to its thread setting.
     """
     if num_threads is None:
         yield
@@ -101,15 +103,34 @@ def build_trainer(
     )
 
 
-def evaluation_trainer(cfg: DictConfig, stage: DictConfig, checkpoint: Path) -> L.Trainer:
-    """A Trainer for ``trainer.test`` of a finished checkpoint: no logger, no callbacks, no checkpoints."""
-    return instantiate(
+def evaluate_checkpoint(
+    cfg: DictConfig,
+    stage: DictConfig,
+    module: L.LightningModule,
+    datamodule: L.LightningDataModule,
+    checkpoint: Path,
+    prefix: str,
+    tracker=None,
+    weights_only: bool = True,
+) -> dict[str, float]:
+    """``trainer.test`` of a finished checkpoint loaded into ``module`` on the data module's test split, under
+    the stage's Trainer settings (no logger, callbacks or checkpoints) and thread count; the ``test/`` keys
+    are returned (and logged to ``tracker``) as ``<prefix>/<key>``."""
+    state = torch.load(checkpoint, map_location="cpu", weights_only=weights_only)["state_dict"]
+    module.load_state_dict(state)
+    trainer = instantiate(
         trainer_config(cfg, stage),
         logger=False,
         callbacks=[],
         enable_checkpointing=False,
         default_root_dir=str(checkpoint.parent),
     )
+    with torch_threads(stage.get("num_threads")):
+        results = trainer.test(module, datamodule=datamodule, verbose=False)[0]
+    metrics = {f"{prefix}/{k.removeprefix('test/')}": float(v) for k, v in results.items()}
+    if tracker is not None:
+        tracker.log_metrics(metrics)
+    return metrics
 
 
 def fit_resuming(cfg: DictConfig, stage: DictConfig, name: str, module, datamodule, out_dir: Path, tracker) -> Path:

@@ -11,13 +11,12 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 
 from synloc_exp.detector.data import DetectorDataModule
 from synloc_exp.detector.module import DetectorModule
-from synloc_exp.training import evaluation_trainer, fit_resuming
+from synloc_exp.training import evaluate_checkpoint, fit_resuming
 
 log = logging.getLogger(__name__)
 
@@ -80,12 +79,7 @@ def evaluate_detector(
 
     datamodule = build_datamodule(cfg, data_root(cfg, [split]), domain)
     datamodule.splits["test"] = split
-    module = build_module(cfg)
-    module.load_state_dict(torch.load(checkpoint, map_location="cpu", weights_only=False)["state_dict"])
-    trainer = evaluation_trainer(cfg, detector_cfg(cfg), checkpoint)
-    results = trainer.test(module, datamodule=datamodule, verbose=False)[0]
-    domain = datamodule.train_domain
-    metrics = {f"{split}/{domain}/{k.removeprefix('test/')}": float(v) for k, v in results.items()}
-    if tracker is not None:
-        tracker.log_metrics(metrics)
-    return metrics
+    prefix = f"{split}/{datamodule.train_domain}"
+    return evaluate_checkpoint(
+        cfg, detector_cfg(cfg), build_module(cfg), datamodule, checkpoint, prefix, tracker, weights_only=False
+    )

@@ -11,13 +11,12 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 
 from synloc_exp.pose.data import PoseDataModule
 from synloc_exp.pose.module import PoseModule
-from synloc_exp.training import evaluation_trainer, fit_resuming, torch_threads
+from synloc_exp.training import evaluate_checkpoint, fit_resuming
 
 log = logging.getLogger(__name__)
 
@@ -74,16 +73,6 @@ def evaluate_pose(cfg: DictConfig, checkpoint: Path, split: str, tracker=None) -
     """Metrics of a trained checkpoint on ``split`` with ground-truth boxes (``<split>/...`` keys)."""
     from synloc_exp.data.sources import data_root
 
-    root = data_root(cfg, [split])
-    datamodule = build_datamodule(cfg, root, split)
+    datamodule = build_datamodule(cfg, data_root(cfg, [split]), split)
     datamodule.splits["test"] = split
-    module = build_module(cfg)
-    state = torch.load(checkpoint, map_location="cpu", weights_only=True)["state_dict"]
-    module.load_state_dict(state)
-    trainer = evaluation_trainer(cfg, _pose_cfg(cfg), checkpoint)
-    with torch_threads(_pose_cfg(cfg).get("num_threads")):
-        results = trainer.test(module, datamodule=datamodule, verbose=False)[0]
-    metrics = {f"{split}/{k.removeprefix('test/')}": float(v) for k, v in results.items()}
-    if tracker is not None:
-        tracker.log_metrics(metrics)
-    return metrics
+    return evaluate_checkpoint(cfg, _pose_cfg(cfg), build_module(cfg), datamodule, checkpoint, split, tracker)
