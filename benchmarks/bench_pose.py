@@ -1,10 +1,8 @@
-"""Pose model throughput: training crops/s (data pipeline alone, and with the model), and batched
-inference against one crop at a time, at the demo recipe's size (RTMPose-t, 96x128 input).
-
-The model runs on one intra-op thread (``pose.num_threads: 1`` of the demo recipe): on this shared
-2-core machine two threads were 5-10x slower. Runs on a small temporary SynLoc-format split of random
-960x540 frames (the crop cache is built once in the temporary folder, as training does, and is not part
-of the timings).
+"""Pose model throughput for the demo recipe's network (``conf/pose/default.yaml``: RTMPose-t, 64x96 input,
+stride-16 head): training crops/s (data pipeline alone, and with the model, on the recipe's
+``pose.num_threads``), and batched inference against one crop at a time on torch's default threads, as the
+pipeline runs it. Runs on a small temporary SynLoc-format split of random 960x540 frames (the crop cache is
+built once in the temporary folder, as training does, and is not part of the timings).
 """
 
 from __future__ import annotations
@@ -19,12 +17,11 @@ import torch
 from fake_frames import write_fake_split
 
 from synloc_exp.data import SynLocDataset, dataset_fingerprint
-from synloc_exp.models.rtmpose import RTMPose
 from synloc_exp.pose.data import AugmentSettings, CropSettings, PoseCropDataset, build_crop_cache
 from synloc_exp.pose.inference import estimate
 from synloc_exp.pose.module import PoseModule, parameter_groups
+from synloc_exp.training import torch_threads
 
-INPUT_SIZE = (96, 128)
 FRAME_W, FRAME_H = 960, 540
 NUM_FRAMES, PEOPLE = 8, 16
 
@@ -40,13 +37,16 @@ def _rate(fn, items: int, repeats: int = 3) -> float:
 
 
 def run(report) -> None:
-    from synloc_exp.training import torch_threads
+    from hydra.utils import instantiate
 
-    with torch_threads(1):
-        _run(report)
+    from synloc_exp.config import compose
+
+    pose = compose([]).pose
+    net = instantiate(pose.net)
+    _run(report, net, f"{pose.name} {net.input_size[0]}x{net.input_size[1]}", pose.num_threads)
 
 
-def _run(report) -> None:
+def _run(report, net, label: str, train_threads: int | None) -> None:
     rng = np.random.default_rng(0)
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
@@ -54,7 +54,7 @@ def _run(report) -> None:
         boxes = write_fake_split(root, FRAME_W, FRAME_H, NUM_FRAMES, PEOPLE, (30, 90), rng, noise_background=True)
         dataset = SynLocDataset(root, "train")
         cache = build_crop_cache(
-            dataset, Path(tmp) / "cache", dataset_fingerprint(root, "train"), CropSettings(INPUT_SIZE)
+            dataset, Path(tmp) / "cache", dataset_fingerprint(root, "train"), CropSettings(net.input_size)
         )
         crops = PoseCropDataset(cache, AugmentSettings())
         loader = torch.utils.data.DataLoader(crops, batch_size=32, shuffle=True, num_workers=0)
@@ -64,7 +64,6 @@ def _run(report) -> None:
             "crops/s",
         )
 
-        net = RTMPose.from_preset("t", input_size=INPUT_SIZE)
         module = PoseModule(net=net, optimizer=partial(torch.optim.AdamW, lr=1e-3), ema_momentum=2e-4)
         optimizer = torch.optim.AdamW(parameter_groups(net, 0.05), lr=1e-3)
         batches = [b for _, b in zip(range(2), loader, strict=False)]
@@ -78,15 +77,18 @@ def _run(report) -> None:
                 optimizer.step()
                 module.on_train_batch_end(None, batch, 0)
 
-        rate = _rate(train_steps, 64, repeats=2)
-        report("train step incl. EMA (RTMPose-t 96x128, batch 32, 1 thread)", rate, "crops/s")
+        with torch_threads(train_threads):
+            rate = _rate(train_steps, 64, repeats=2)
+            threads = torch.get_num_threads()
+        report(f"train step incl. EMA ({label}, batch 32, {threads} threads)", rate, "crops/s")
 
         frames = [dataset[i]["image"] for i in range(4)]
         frame_boxes = boxes[:4]
         n = sum(len(b) for b in frame_boxes)
         net.eval()
-        batched = _rate(lambda: estimate(net, frames, frame_boxes, batch_size=64), n)
-        single = _rate(lambda: estimate(net, frames[:1], [frame_boxes[0]], batch_size=1), len(frame_boxes[0]), 2)
-        report("inference batched (64 crops / pass, flip test, 1 thread)", batched, "crops/s")
-        report("inference one crop at a time (flip test, 1 thread)", single, "crops/s")
+        batched = _rate(lambda: estimate(net, frames, frame_boxes, batch_size=64), n, repeats=5)
+        single = _rate(lambda: estimate(net, frames[:1], [frame_boxes[0]], batch_size=1), len(frame_boxes[0]), 5)
+        label = f"{label}, {torch.get_num_threads()} threads"
+        report(f"inference batched (64 crops / pass, flip test, {label})", batched, "crops/s")
+        report(f"inference one crop at a time (flip test, {label})", single, "crops/s")
         report("inference batched vs one at a time", batched / single, "x")

@@ -1,5 +1,9 @@
 # The CPU demo recipe (the group default): RTMPose-t at 64x96 on the synthetic 960x540 frames, trained from
 # scratch in about 10 minutes on one core of the 2-core demo machine (the data loader takes the other).
+# Measured idle, an epoch takes 33 s on one thread and 23 s on two, but the thread count changes the float
+# arithmetic and so the trained model: this recipe's model (one thread) reaches test mAP-LocSim 0.805 with
+# ground-truth boxes; the same recipe on two threads gave 0.792, on two threads for 24 epochs 0.782, at
+# 96x128 for 12 epochs 0.771 (val: 0.762, 0.733, 0.749, 0.750). The 0.8 target is within that spread.
 # The demo's people are 10-30 px tall, so a 64x96 crop already upsamples them; at such inputs the
 # stride-32 map leaves the head 6 numbers per keypoint and it learns no localization in minutes (measured:
 # 1.2-1.3 px errors, the box-relative mean), so the head reads the stride-16 map (24 per keypoint).
@@ -7,6 +11,11 @@ defaults: [rtmpose_t, _self_]
 name: demo_rtmpose_t
 input_size: [64, 96]
 num_threads: 1
+# The keypoint is the mean bin of the trained distribution rather than its best bin (RTMPose, paper scale):
+# at these small inputs a bin is half an input pixel, and on val with ground-truth boxes the mean gave
+# mAP-LocSim 0.762 against 0.749 for the argmax (world error median 0.133 m against 0.140 m).
+inference:
+  decode: expectation
 
 net:
   feature_stride: 16
