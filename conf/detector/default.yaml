@@ -5,8 +5,8 @@ defaults: [yolo_n, _self_]
 name: demo_yolo_n
 input_size: 320
 # A frame gives 8 SAHI crops, each as costly as a whole letterboxed frame: 6 crop epochs (900 steps of 16)
-# and 24 full-frame epochs (456 steps) take about 16.5 and 8.5 minutes on the 2-core demo machine (measured
-# idle: 0.9-1.0 step/s), which keeps the demo ablation within its 45-minute budget. Test-crop box AP50 of
+# and 24 full-frame epochs (456 steps) take 15.8 and 7.8 minutes on the 2-core demo machine (measured idle
+# in a clean-clone `make ablations`, 38.4 minutes in all), within the ablation's 45 minutes. Test-crop AP50 of
 # the crop detector (measured): 0.781 after 4 epochs, 0.798 after 5, 0.807 after 6.
 epochs_by_domain:
   full: 24
