@@ -152,7 +152,6 @@ def build_localizer(cfg: DictConfig, detector_checkpoint: Path | None = None, po
 
         pose = load_pose_net(pose_checkpoint)
     p = cfg.pipeline
-    pose_inference = cfg.pose.get("inference") or {}
     return Localizer(
         TilingSettings(**_plain(cfg.tiling)),
         detector=detector,
@@ -162,8 +161,8 @@ def build_localizer(cfg: DictConfig, detector_checkpoint: Path | None = None, po
         detector_nms_iou=cfg.detector.inference.nms_iou_threshold,
         detector_max_detections=cfg.detector.inference.max_detections,
         pose_batch_size=p.pose_batch_size,
-        pose_decode=pose_inference.get("decode", "argmax"),
-        pose_decode_beta=pose_inference.get("decode_beta", 10.0),
+        pose_decode=cfg.pose.inference.decode,
+        pose_decode_beta=cfg.pose.inference.decode_beta,
         position=p.position,
         score_mode=p.score_mode,
         frames_per_batch=p.frames_per_batch,
