@@ -170,3 +170,19 @@ def test_detector_configs_compose_and_build(name):
     if name == "yolo_l":
         assert 22e6 < net.num_parameters() < 28e6
         assert detector.epochs == 20 and detector.input_size == 1280
+
+
+def test_train_detector_model_depends_on_the_seed_alone(fake_root, tmp_path):
+    """What ran before in the process (an earlier stage drawing random numbers) does not change the model."""
+    from synloc_exp.detector.train import train_detector
+
+    def trained(name: str, seed: int) -> dict[str, torch.Tensor]:
+        cfg = compose([*smoke_overrides(fake_root, tmp_path), f"seed={seed}"])
+        checkpoint = train_detector(cfg, tmp_path / name, tracker=None)
+        return torch.load(checkpoint, map_location="cpu", weights_only=False)["state_dict"]
+
+    first = trained("first", 0)
+    torch.rand(1000), np.random.rand(1000)  # noqa: NPY002 - the global states an earlier stage would move
+    again, other = trained("again", 0), trained("other", 1)
+    assert all(torch.equal(first[k], again[k]) for k in first)
+    assert not all(torch.equal(first[k], other[k]) for k in first)

@@ -337,3 +337,23 @@ def test_train_pose_resumes_from_last_checkpoint(fake_root, tmp_path, caplog):
     assert {"val/world_err_median", "val/px_err_pelvis_median", "val/loss"} <= set(metrics)
     net = load_pose_net(last)
     assert net.input_size == (64, 96)
+
+
+def test_train_pose_model_depends_on_the_seed_alone(fake_root, tmp_path):
+    """What ran before in the process (an earlier stage drawing random numbers) does not change the model."""
+    from omegaconf import OmegaConf
+
+    from synloc_exp.pose.train import train_pose
+    from synloc_exp.tracking import NullTracker
+
+    def trained(name: str, seed: int) -> dict[str, torch.Tensor]:
+        cfg = _stage_cfg(fake_root, tmp_path, 1)
+        OmegaConf.update(cfg, "seed", seed)
+        checkpoint = train_pose(cfg, tmp_path / name, NullTracker())
+        return torch.load(checkpoint, map_location="cpu", weights_only=True)["state_dict"]
+
+    first = trained("first", 0)
+    torch.rand(1000), np.random.rand(1000)  # noqa: NPY002 - the global states an earlier stage would move
+    again, other = trained("again", 0), trained("other", 1)
+    assert all(torch.equal(first[k], again[k]) for k in first)
+    assert not all(torch.equal(first[k], other[k]) for k in first)

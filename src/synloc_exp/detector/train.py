@@ -16,6 +16,7 @@ from omegaconf import DictConfig
 
 from synloc_exp.detector.data import DetectorDataModule
 from synloc_exp.detector.module import DetectorModule
+from synloc_exp.runner import seed_all
 from synloc_exp.training import evaluate_checkpoint, fit_resuming
 
 log = logging.getLogger(__name__)
@@ -67,6 +68,7 @@ def train_detector(cfg: DictConfig, out_dir: Path, tracker) -> Path:
     detector = detector_cfg(cfg)
     splits = [s for s in (detector.data.train_split, detector.data.val_split) if s]
     datamodule = build_datamodule(cfg, data_root(cfg, splits))
+    seed_all(cfg.seed)  # the model depends on the seed alone, not on what trained before it in this process
     return fit_resuming(cfg, detector, "detector", build_module(cfg), datamodule, Path(out_dir), tracker)
 
 

@@ -16,6 +16,7 @@ from omegaconf import DictConfig
 
 from synloc_exp.pose.data import PoseDataModule
 from synloc_exp.pose.module import PoseModule
+from synloc_exp.runner import seed_all
 from synloc_exp.training import evaluate_checkpoint, fit_resuming
 
 log = logging.getLogger(__name__)
@@ -66,6 +67,7 @@ def train_pose(cfg: DictConfig, out_dir: Path, tracker) -> Path:
 
     pose = _pose_cfg(cfg)
     root = data_root(cfg, [s for s in (pose.data.train_split, pose.data.val_split) if s])
+    seed_all(cfg.seed)  # the model depends on the seed alone, not on what trained before it in this process
     return fit_resuming(cfg, pose, "pose", build_module(cfg), build_datamodule(cfg, root), Path(out_dir), tracker)
 
 
