@@ -6,8 +6,8 @@ name: demo_yolo_n
 input_size: 320
 # A frame gives 8 SAHI crops, each as costly as a whole letterboxed frame: 6 crop epochs (900 steps of 16)
 # and 24 full-frame epochs (456 steps) take 15.8 and 7.8 minutes on the 2-core demo machine (measured idle
-# in a clean-clone `make ablations`, 38.4 minutes in all), within the ablation's 45 minutes. Test-crop AP50 of
-# the crop detector (measured): 0.781 after 4 epochs, 0.798 after 5, 0.807 after 6.
+# in a clean-clone `make ablations`; 17.8 and 8.7 minutes on a slower day). Test-crop AP50 of the crop
+# detector (measured): 0.781 after 4 epochs, 0.798 after 5, 0.807 after 6.
 epochs_by_domain:
   full: 24
   sahi_crops: 6
