@@ -176,3 +176,20 @@ def run_cli(*args: str, cwd: Path, env: dict | None = None, timeout: float = 300
 def cli():
     """``cli(*args, cwd=..., env=None)``: the real entry point in a subprocess (see :func:`run_cli`)."""
     return run_cli
+
+
+@pytest.fixture
+def assert_seeded_by_config():
+    """A check of a training function ``trained(name, seed) -> state dict``: the same seed gives the same
+    weights after the process's random states have moved (as an earlier stage moves them), another seed
+    gives other weights."""
+    import torch
+
+    def check(trained) -> None:
+        first = trained("first", 0)
+        torch.rand(1000), np.random.rand(1000)  # noqa: NPY002 - the global states an earlier stage would move
+        again, other = trained("again", 0), trained("other", 1)
+        assert all(torch.equal(first[k], again[k]) for k in first)
+        assert not all(torch.equal(first[k], other[k]) for k in first)
+
+    return check

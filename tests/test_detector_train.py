@@ -172,7 +172,7 @@ def test_detector_configs_compose_and_build(name):
         assert detector.epochs == 20 and detector.input_size == 1280
 
 
-def test_train_detector_model_depends_on_the_seed_alone(fake_root, tmp_path):
+def test_train_detector_model_depends_on_the_seed_alone(fake_root, tmp_path, assert_seeded_by_config):
     """What ran before in the process (an earlier stage drawing random numbers) does not change the model."""
     from synloc_exp.detector.train import train_detector
 
@@ -181,8 +181,4 @@ def test_train_detector_model_depends_on_the_seed_alone(fake_root, tmp_path):
         checkpoint = train_detector(cfg, tmp_path / name, tracker=None)
         return torch.load(checkpoint, map_location="cpu", weights_only=False)["state_dict"]
 
-    first = trained("first", 0)
-    torch.rand(1000), np.random.rand(1000)  # noqa: NPY002 - the global states an earlier stage would move
-    again, other = trained("again", 0), trained("other", 1)
-    assert all(torch.equal(first[k], again[k]) for k in first)
-    assert not all(torch.equal(first[k], other[k]) for k in first)
+    assert_seeded_by_config(trained)

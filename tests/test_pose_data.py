@@ -339,7 +339,7 @@ def test_train_pose_resumes_from_last_checkpoint(fake_root, tmp_path, caplog):
     assert net.input_size == (64, 96)
 
 
-def test_train_pose_model_depends_on_the_seed_alone(fake_root, tmp_path):
+def test_train_pose_model_depends_on_the_seed_alone(fake_root, tmp_path, assert_seeded_by_config):
     """What ran before in the process (an earlier stage drawing random numbers) does not change the model."""
     from omegaconf import OmegaConf
 
@@ -352,8 +352,4 @@ def test_train_pose_model_depends_on_the_seed_alone(fake_root, tmp_path):
         checkpoint = train_pose(cfg, tmp_path / name, NullTracker())
         return torch.load(checkpoint, map_location="cpu", weights_only=True)["state_dict"]
 
-    first = trained("first", 0)
-    torch.rand(1000), np.random.rand(1000)  # noqa: NPY002 - the global states an earlier stage would move
-    again, other = trained("again", 0), trained("other", 1)
-    assert all(torch.equal(first[k], again[k]) for k in first)
-    assert not all(torch.equal(first[k], other[k]) for k in first)
+    assert_seeded_by_config(trained)
