@@ -1,7 +1,7 @@
 # The CPU demo recipe (the group default): RTMPose-t at 64x96 on the synthetic 960x540 frames, trained from
-# scratch in about 14 minutes on one core of the 2-core demo machine (the data loader takes the other; an
-# epoch takes 33 s idle). One thread keeps the arithmetic, and so the trained model, the same on every
-# machine: a clean clone reproduces the numbers to the last digit, and a different thread count trains a
+# scratch in 14-17 minutes on one core of the 2-core demo machine (the data loader takes the other; an
+# epoch takes 33-42 s). One thread keeps the arithmetic, and so the trained model, the same from run to
+# run: a clean clone reproduces the numbers to the last digit, and a different thread count trains a
 # different model.
 # Test mAP-LocSim with ground-truth boxes (val in brackets), seeds 0 / 1: this recipe 0.811 (0.759) / 0.816
 # (0.785); with 16 epochs 0.803 (0.741) / 0.798 (0.754); with 16 epochs and mmpose's label width for the
