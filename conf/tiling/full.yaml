@@ -14,7 +14,7 @@ max_iter: 100
 # Merging across windows: nms | greedynmm | none, metric iou | ios. NMS/IOU 0.5 is what SAHI itself runs at
 # a confidence below 0.1 (it switches silently; here the choice is explicit). The results keep low-score
 # boxes (score_threshold 0.05: the threshold is chosen later on val), and GREEDYNMM/IOS would fold every
-# low-score box that contains a true one into its union: measured on the demo, B1's box AP50 fell to 0.00.
+# low-score box that contains a true one into its union, losing the true boxes (see docs/results.md).
 # SAHI's GREEDYNMM/IOS 0.5 default suits thresholds of 0.1 and above (a warning says so otherwise).
 merge_method: nms
 merge_metric: iou
