@@ -15,10 +15,10 @@ import numpy as np
 import torch
 from fake_frames import write_fake_split
 
-from synloc_exp.detector.data import WindowDataset, build_window_cache, collate
-from synloc_exp.detector.inference import detect
-from synloc_exp.detector.loss import DetectionLoss
-from synloc_exp.detector.net import YOLODetector
+from synloc_exp.inference.detector import detect
+from synloc_exp.models.detector import YOLODetector
+from synloc_exp.training.detector.data import WindowDataset, build_window_cache, collate
+from synloc_exp.training.detector.loss import DetectionLoss
 
 # (label, frame width, height, slice = input size, detector preset)
 SCALES = [("demo", 960, 540, 320, "n"), ("paper", 3840, 2160, 1280, "l")]

@@ -17,9 +17,10 @@ EXAMPLE = Path(__file__).resolve().parents[2] / "shared" / "synloc-example"
 def camera():
     if (EXAMPLE / "lens.json").is_file():
         return camera_from_lens(np.load(EXAMPLE / "camera_matrix.npy"), json.loads((EXAMPLE / "lens.json").read_text()))
-    from synloc_exp.data.synthetic import default_camera  # pragma: no cover - without ../shared
+    from synloc_exp.data.synthetic.arenas import make_arena  # pragma: no cover - without ../shared
 
-    return default_camera()
+    arena = make_arena(0, 0)
+    return arena.camera_matrix, arena.dist_poly, arena.undist_poly
 
 
 def best_of(fn, repeats: int = 3) -> float:

@@ -13,7 +13,7 @@ FRAMES = 12
 
 
 def _models(cfg, cache, fingerprints):
-    from synloc_exp.experiment import detector_spec, pose_spec
+    from synloc_exp.orchestration.experiment import detector_spec, pose_spec
 
     detector = cache.lookup("train_detector", detector_spec(cfg, fingerprints))
     pose = cache.lookup("train_pose", pose_spec(cfg, fingerprints))
@@ -23,10 +23,10 @@ def _models(cfg, cache, fingerprints):
 def run(report) -> None:
     from hydra.utils import instantiate
 
-    from synloc_exp.config import compose
     from synloc_exp.data.sources import data_root, open_split, split_fingerprint
-    from synloc_exp.experiment import build_localizer
-    from synloc_exp.stages import StageCache
+    from synloc_exp.orchestration.config import compose
+    from synloc_exp.orchestration.experiment import build_localizer
+    from synloc_exp.orchestration.stages import StageCache
 
     for strategy, experiment in (("full", "C"), ("sahi", "B1"), ("baat", "A1"), ("gt", "GT")):
         cfg = compose([f"+experiment={experiment}", "pipeline.num_workers=0"])

@@ -17,10 +17,11 @@ import torch
 from fake_frames import write_fake_split
 
 from synloc_exp.data import SynLocDataset, dataset_fingerprint
-from synloc_exp.pose.data import AugmentSettings, CropSettings, PoseCropDataset, build_crop_cache
-from synloc_exp.pose.inference import estimate
-from synloc_exp.pose.module import PoseModule, parameter_groups
-from synloc_exp.training import torch_threads
+from synloc_exp.inference.pose import estimate
+from synloc_exp.training.optim import parameter_groups
+from synloc_exp.training.pose.data import AugmentSettings, CropSettings, PoseCropDataset, build_crop_cache
+from synloc_exp.training.pose.module import PoseModule
+from synloc_exp.training.trainer import torch_threads
 
 FRAME_W, FRAME_H = 960, 540
 NUM_FRAMES, PEOPLE = 8, 16
@@ -39,7 +40,7 @@ def _rate(fn, items: int, repeats: int = 3) -> float:
 def run(report) -> None:
     from hydra.utils import instantiate
 
-    from synloc_exp.config import compose
+    from synloc_exp.orchestration.config import compose
 
     pose = compose([]).pose
     net = instantiate(pose.net)

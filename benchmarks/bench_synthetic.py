@@ -7,8 +7,8 @@ import time
 
 import numpy as np
 
-from synloc_exp.data.arenas import make_arena
 from synloc_exp.data.synthetic import SceneSettings, encode_jpeg, frame_seed, generate, render_frame
+from synloc_exp.data.synthetic.arenas import make_arena
 
 DEMO = (960, 540)
 UHD = (3840, 2160)

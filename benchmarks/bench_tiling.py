@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from synloc_exp.tiling import baat_stats, baat_windows, merge_detections, sahi_grid
+from synloc_exp.tiling import baat_windows, merge_detections, sahi_grid
 
 N_BOXES = 300
 N_FRAMES = 40
@@ -59,6 +59,17 @@ def per_call_seconds(fn, calls: int) -> float:
     return best
 
 
+def window_stats(windows, iterations: int) -> dict[str, float]:
+    win = np.asarray(windows, dtype=np.int64).reshape(-1, 4)
+    areas = (win[:, 2] - win[:, 0]) * (win[:, 3] - win[:, 1])
+    return {
+        "num_windows": float(len(win)),
+        "num_unique_windows": float(len(np.unique(win, axis=0))),
+        "mean_window_area": float(areas.mean()) if len(win) else 0.0,
+        "iterations": float(iterations),
+    }
+
+
 def run(report) -> None:
     rng = np.random.default_rng(0)
     for label, width, height, slice_size, overlap in SCALES:
@@ -75,7 +86,7 @@ def run(report) -> None:
                     width, height, boxes, slice_size, overlap, scores=scores, steer_threshold=threshold
                 )
                 times.append(time.perf_counter() - start)
-                stats.append(baat_stats(windows, iterations))
+                stats.append(window_stats(windows, iterations))
             tag = f"BAAT {label} {N_BOXES} {kind} coarse boxes, {steer}"
             report(f"{tag}: time per frame (median)", 1e3 * float(np.median(times)), "ms")
             report(f"{tag}: windows per frame", np.mean([s["num_windows"] for s in stats]), "windows")

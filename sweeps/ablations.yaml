@@ -11,7 +11,7 @@ hydra:
       +experiment: C,B1,B2,A1,A2,GT,bbox_bottom
   callbacks:
     sweep:
-      _target_: synloc_exp.sweep.SweepTracking
+      _target_: synloc_exp.orchestration.sweep.SweepTracking
       name: ablations
       tracking_uri: ${logger.tracking_uri}
       experiment_name: ${logger.experiment_name}

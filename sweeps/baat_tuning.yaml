@@ -13,7 +13,7 @@ hydra:
       tiling.steer_threshold: null,0.05,0.25
   callbacks:
     sweep:
-      _target_: synloc_exp.sweep.SweepTracking
+      _target_: synloc_exp.orchestration.sweep.SweepTracking
       name: baat_tuning
       tracking_uri: ${logger.tracking_uri}
       experiment_name: ${logger.experiment_name}

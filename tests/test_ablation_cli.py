@@ -105,4 +105,4 @@ def test_localize_then_evaluate_through_the_cli(tmp_path):
         timeout=300,
     )
     metrics = json.loads((run_dir / "metrics.json").read_text())
-    assert 0.0 <= metrics["locsim_tau1/map_locsim"] <= 1.0 and "box/AP50" in metrics
+    assert 0.0 <= metrics["test/map_locsim"] <= 1.0 and "test/box_AP50" in metrics

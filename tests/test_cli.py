@@ -146,8 +146,8 @@ def test_inspect_data_end_to_end(cli, cli_converted, workdir, tracking_uri):
 
 def test_failing_task_marks_the_run_failed(workdir, tracking_uri, capsys):
     """The runner the CLI calls, in process (a second CLI run would cost seconds of imports for no more)."""
-    from synloc_exp.config import compose
-    from synloc_exp.runner import run_task
+    from synloc_exp.orchestration.config import compose
+    from synloc_exp.orchestration.runner import run_task
 
     missing = workdir / "nonexistent"
     run_dir = workdir / "run_fail"

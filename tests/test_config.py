@@ -14,8 +14,8 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.errors import ConfigCompositionException
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from synloc_exp.config import compose, flatten, register_resolvers
-from synloc_exp.paths import config_dir, default_tracking_uri, project_root
+from synloc_exp.orchestration.config import compose, flatten, register_resolvers
+from synloc_exp.orchestration.paths import config_dir, default_tracking_uri, project_root
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"

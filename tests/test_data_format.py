@@ -386,7 +386,7 @@ def test_resolve_scale_auto_reads_the_first_image_header(tmp_path, make_split, c
 
 
 def test_open_split_fullhd_from_config(tmp_path, make_split, coco):
-    from synloc_exp.config import compose
+    from synloc_exp.orchestration.config import compose
 
     _fullhd(tmp_path, make_split, coco)
     cfg = compose(["data=synloc_fullhd", f"data.root={tmp_path / '4k'}", f"data.images_root={tmp_path / 'hd'}"])

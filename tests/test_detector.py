@@ -11,8 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from synloc_exp.detector.assigner import TaskAlignedAssigner
-from synloc_exp.detector.data import (
+from synloc_exp.boxes import fit_scale, letterbox, postprocess
+from synloc_exp.inference.detector import detect
+from synloc_exp.models.detector import PRESETS, DetectorOutput, YOLODetector
+from synloc_exp.training.detector.assigner import TaskAlignedAssigner
+from synloc_exp.training.detector.data import (
     DetectorDataModule,
     WindowDataset,
     build_window_cache,
@@ -20,9 +23,7 @@ from synloc_exp.detector.data import (
     collate,
     frame_windows,
 )
-from synloc_exp.detector.inference import detect, fit_scale, letterbox, postprocess
-from synloc_exp.detector.loss import DetectionLoss, box_iou_loss, quality_focal_loss, varifocal_loss
-from synloc_exp.detector.net import PRESETS, DetectorOutput, YOLODetector
+from synloc_exp.training.detector.loss import DetectionLoss, box_iou_loss, quality_focal_loss, varifocal_loss
 
 GRASS = (40, 140, 50)
 PERSON = (230, 30, 30)

@@ -11,12 +11,13 @@ import numpy as np
 import pytest
 import torch
 
-from synloc_exp.config import compose
-from synloc_exp.detector.data import DetectorDataModule
-from synloc_exp.detector.inference import detect, load_detector
-from synloc_exp.detector.module import DetectorModule, warmup_cosine
-from synloc_exp.detector.net import YOLODetector
 from synloc_exp.evaluation import BOX_KEYS
+from synloc_exp.inference.detector import detect, load_detector
+from synloc_exp.models.detector import YOLODetector
+from synloc_exp.orchestration.config import compose
+from synloc_exp.training.detector.data import DetectorDataModule
+from synloc_exp.training.detector.module import DetectorModule
+from synloc_exp.training.optim import warmup_cosine
 from test_detector import make_fake_dataset  # tests/ is on sys.path under pytest
 
 CONF = Path(__file__).resolve().parents[1] / "conf" / "detector"
@@ -64,7 +65,7 @@ def test_smoke_training_lowers_the_loss(fake_root, tmp_path):
     module = DetectorModule(
         YOLODetector(0.167, 0.125),
         partial(torch.optim.AdamW, lr=4e-3),
-        partial(warmup_cosine, warmup_steps=5),
+        partial(warmup_cosine, warmup_steps=5, min_lr_ratio=0.05),
         ema_momentum=0.05,
         ema_gamma=10,
     )
@@ -114,7 +115,7 @@ def smoke_overrides(root: Path, tmp_path: Path, **extra: str) -> list[str]:
 
 
 def test_train_stage_resumes_after_an_interruption(fake_root, tmp_path, monkeypatch):
-    from synloc_exp.detector.train import evaluate_detector, train_detector
+    from synloc_exp.orchestration.models import evaluate_model, train_model
 
     out_dir = tmp_path / "run"
     cfg = compose(smoke_overrides(fake_root, tmp_path, **{"detector.epochs": "2"}))
@@ -127,7 +128,7 @@ def test_train_stage_resumes_after_an_interruption(fake_root, tmp_path, monkeypa
 
     monkeypatch.setattr(DetectorModule, "training_step", interrupted)
     with pytest.raises(RuntimeError, match="simulated interruption"):
-        train_detector(cfg, out_dir, tracker=None)
+        train_model(cfg, "detector", out_dir, tracker=None)
     last = out_dir / "checkpoints" / "last.ckpt"
     assert last.is_file()
     interrupted_step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
@@ -142,7 +143,7 @@ def test_train_stage_resumes_after_an_interruption(fake_root, tmp_path, monkeypa
         return original(self, batch, batch_idx)
 
     monkeypatch.setattr(DetectorModule, "training_step", counted)
-    checkpoint = train_detector(cfg, out_dir, tracker=None)
+    checkpoint = train_model(cfg, "detector", out_dir, tracker=None)
     state = torch.load(out_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
     # The rerun trained the second epoch only (a fresh start would have trained two).
     assert state["global_step"] == 2 * steps_per_epoch
@@ -152,7 +153,7 @@ def test_train_stage_resumes_after_an_interruption(fake_root, tmp_path, monkeypa
     net = load_detector(checkpoint)
     ((boxes, scores),) = detect(net, [np.zeros((80, 120, 3), np.uint8)], input_size=96, score_threshold=0.0)
     assert boxes.shape[1] == 4 and len(boxes) == len(scores)
-    metrics = evaluate_detector(cfg, checkpoint, "test", "full")
+    metrics = evaluate_model(cfg, "detector", checkpoint, "test", "full")
     assert set(metrics) == {f"test/full/{k}" for k in BOX_KEYS} | {"test/full/loss"}
 
 
@@ -174,11 +175,11 @@ def test_detector_configs_compose_and_build(name):
 
 def test_train_detector_model_depends_on_the_seed_alone(fake_root, tmp_path, assert_seeded_by_config):
     """What ran before in the process (an earlier stage drawing random numbers) does not change the model."""
-    from synloc_exp.detector.train import train_detector
+    from synloc_exp.orchestration.models import train_model
 
     def trained(name: str, seed: int) -> dict[str, torch.Tensor]:
         cfg = compose([*smoke_overrides(fake_root, tmp_path), f"seed={seed}"])
-        checkpoint = train_detector(cfg, tmp_path / name, tracker=None)
+        checkpoint = train_model(cfg, "detector", tmp_path / name, tracker=None)
         return torch.load(checkpoint, map_location="cpu", weights_only=False)["state_dict"]
 
     assert_seeded_by_config(trained)

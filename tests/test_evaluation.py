@@ -270,7 +270,7 @@ def test_box_ap_of_the_ground_truth_boxes_is_one_with_ids_from_zero():
 def test_the_val_threshold_is_applied_unchanged(tmp_path):
     gt, results = random_case(np.random.default_rng(5), 5, tie_scores=False)
     val = evaluate_locsim(gt, results)
-    (tmp_path / "metrics.json").write_text(json.dumps({"locsim_tau1/score_threshold": 0.37}))
+    (tmp_path / "metrics.json").write_text(json.dumps({"val/score_threshold": 0.37}))
     assert val_score_threshold(val) == val["score_threshold"]
     assert val_score_threshold(tmp_path / "metrics.json") == 0.37
     test = apply_val_threshold(tmp_path / "metrics.json", gt, results, tau=5.0)

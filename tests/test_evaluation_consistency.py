@@ -104,7 +104,7 @@ def test_the_plot_draws_both_curves(gt):
 
 # ---- task=evaluate -----------------------------------------------------------------------------------------
 def _task_cfg(tmp_path: Path, predictions: Path, *extra: str):
-    from synloc_exp.config import compose
+    from synloc_exp.orchestration.config import compose
 
     return compose(
         [
@@ -119,8 +119,8 @@ def _task_cfg(tmp_path: Path, predictions: Path, *extra: str):
 
 
 def test_the_evaluate_task_logs_metrics_figure_and_submission(tmp_path, gt, capsys):
+    from synloc_exp.orchestration.tracking import NullTracker
     from synloc_exp.tasks.evaluate import run
-    from synloc_exp.tracking import NullTracker
 
     cases = json.loads((FIXTURES / "cases.json").read_text())["cases"]
     case = next(c for c in cases if c["name"] == "keypoint_tau1")
@@ -136,14 +136,16 @@ def test_the_evaluate_task_logs_metrics_figure_and_submission(tmp_path, gt, caps
         ),
         tracker,
     )
-    assert metrics["locsim_tau1/map_locsim"] == pytest.approx(case["stats"][0], abs=1e-6)
-    assert "locsim_tau5/map_locsim" in metrics and "box/AP" in metrics and "bbox_surrogate_tau1/map_locsim" in metrics
-    assert "consistency/curve_mae_px" in metrics
+    assert metrics["val/map_locsim"] == pytest.approx(case["stats"][0], abs=1e-6)
+    assert "val/map_locsim_tau5" in metrics and "val/box_AP" in metrics and "val/bbox_surrogate_map_locsim" in metrics
+    assert "val/gc_curve_mae_px" in metrics
     assert json.loads((tmp_path / "metrics.json").read_text()) == pytest.approx(metrics, nan_ok=True)
-    assert {"geometric_consistency.png", "metrics.json", "submission.zip"} <= {Path(a).name for a in tracker.artifacts}
+    assert {"geometric_consistency_val.png", "metrics.json", "submission.zip"} <= {
+        Path(a).name for a in tracker.artifacts
+    }
     assert tracker.tags["threshold_from"] == "best_f1"
     _, metadata = read_submission(tmp_path / "submission.zip")
-    assert metadata == {"score_threshold": metrics["locsim_tau1/score_threshold"], "position_from_keypoint_index": 1}
+    assert metadata == {"score_threshold": metrics["val/score_threshold"], "position_from_keypoint_index": 1}
     printed = capsys.readouterr().out
     assert "LocSim tau=1" in printed and "map_locsim" in printed
 
@@ -162,22 +164,22 @@ def test_the_evaluate_task_logs_metrics_figure_and_submission(tmp_path, gt, caps
         ),
         tracker,
     )
-    assert tracker.tags["threshold_from"] == "val"
-    assert again["locsim_tau5/score_threshold"] == metrics["locsim_tau1/score_threshold"]
+    assert tracker.tags["threshold_from"] == "val_metrics"
+    assert again["val/score_threshold_tau5"] == metrics["val/score_threshold"]
     expected = evaluate_locsim(
         copy.deepcopy(gt),
         case["results"],
         tau=5.0,
         position_from_keypoint_index=1,
-        score_threshold=metrics["locsim_tau1/score_threshold"],
+        score_threshold=metrics["val/score_threshold"],
     )
-    assert again["locsim_tau5/f1"] == pytest.approx(expected["f1"], abs=1e-12)
-    assert not any(k.startswith("box/") for k in again)
+    assert again["val/f1_tau5"] == pytest.approx(expected["f1"], abs=1e-12)
+    assert not any(k.startswith("val/box_") for k in again)
 
 
 def test_the_evaluate_task_needs_predictions(tmp_path):
+    from synloc_exp.orchestration.tracking import NullTracker
     from synloc_exp.tasks.evaluate import run
-    from synloc_exp.tracking import NullTracker
 
     cfg = _task_cfg(tmp_path, tmp_path / "x.json")
     cfg.task.predictions = None
@@ -210,5 +212,5 @@ def test_the_evaluate_command_logs_to_mlflow(tmp_path, cli):
     assert len(runs) == 1
     logged = runs[0].data.metrics
     artifacts = {a.path for a in client.list_artifacts(runs[0].info.run_id)}
-    assert "metrics.json" in artifacts and "geometric_consistency.png" not in artifacts  # no keypoints
-    assert logged["locsim_tau1/map_locsim"] == pytest.approx(case["stats"][0], abs=1e-9)
+    assert "metrics.json" in artifacts and "geometric_consistency_val.png" not in artifacts  # no keypoints
+    assert logged["val/map_locsim"] == pytest.approx(case["stats"][0], abs=1e-9)

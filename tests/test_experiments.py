@@ -9,8 +9,8 @@ import pytest
 from hydra.errors import ConfigCompositionException, MissingConfigException
 from omegaconf import OmegaConf
 
-from synloc_exp.config import compose
-from synloc_exp.paths import config_dir, project_root
+from synloc_exp.orchestration.config import compose
+from synloc_exp.orchestration.paths import config_dir, project_root
 
 EXPERIMENTS = sorted(p.stem for p in (config_dir() / "experiment").glob("*.yaml"))
 PAPER_ARMS = {"C", "B1", "B2", "A1", "A2", "GT", "bbox_bottom"}
@@ -108,17 +108,17 @@ def test_sweeps_compose_from_another_working_directory(sweep, tmp_path, monkeypa
 
 def test_the_ablation_shares_two_detectors_and_one_pose_model():
     """Stage keys: C, B2, A2 share the full-image detector; B1, A1, bbox_bottom the SAHI-crop one; all one pose."""
-    from synloc_exp.experiment import detector_spec, needs_detector, needs_pose, pose_spec
-    from synloc_exp.stages import stage_key
+    from synloc_exp.orchestration.specs import model_spec, needs_detector, needs_pose
+    from synloc_exp.orchestration.stages import stage_key
 
     fingerprints = {"train": "t", "val": "v"}
     detectors, poses = {}, set()
     for name in PAPER_ARMS:
         cfg = compose([f"+experiment={name}"])
         if needs_detector(cfg):
-            detectors[name] = stage_key(detector_spec(cfg, fingerprints))
+            detectors[name] = stage_key(model_spec(cfg, "detector", fingerprints))
         if needs_pose(cfg):
-            poses.add(stage_key(pose_spec(cfg, fingerprints)))
+            poses.add(stage_key(model_spec(cfg, "pose", fingerprints)))
     assert detectors["C"] == detectors["B2"] == detectors["A2"]
     assert detectors["B1"] == detectors["A1"] == detectors["bbox_bottom"]
     assert detectors["C"] != detectors["A1"]
@@ -126,7 +126,7 @@ def test_the_ablation_shares_two_detectors_and_one_pose_model():
 
 
 def test_throughput_settings_do_not_retrain():
-    from synloc_exp.experiment import detector_spec, pose_spec
+    from synloc_exp.orchestration.specs import model_spec
 
     fingerprints = {"train": "t", "val": "v"}
     base = compose(["+experiment=A1"])
@@ -139,13 +139,15 @@ def test_throughput_settings_do_not_retrain():
             "detector.inference.max_detections=50",
         ]
     )
-    assert detector_spec(base, fingerprints) == detector_spec(tuned, fingerprints)
-    assert pose_spec(base, fingerprints) == pose_spec(tuned, fingerprints)
-    assert detector_spec(base, fingerprints) != detector_spec(compose(["+experiment=A1", "seed=1"]), fingerprints)
+    for model in ("detector", "pose"):
+        assert model_spec(base, model, fingerprints) == model_spec(tuned, model, fingerprints)
+    seeded = compose(["+experiment=A1", "seed=1"])
+    assert model_spec(base, "detector", fingerprints) != model_spec(seeded, "detector", fingerprints)
 
 
 def test_the_pose_decode_setting_reaches_validation_and_the_pipeline():
-    from synloc_exp.experiment import build_localizer, pose_spec
+    from synloc_exp.orchestration.models import build_localizer
+    from synloc_exp.orchestration.specs import model_spec
 
     fingerprints = {"train": "t", "val": "v"}
     base = compose(["+experiment=A1", "scale=paper"])
@@ -155,4 +157,4 @@ def test_the_pose_decode_setting_reaches_validation_and_the_pipeline():
     localizer = build_localizer(cfg)
     assert localizer.pose_decode == "expectation" and localizer.pose_decode_beta == cfg.pose.module.loss_beta
     # validation picks the best epoch with it, so the pose stage is trained again
-    assert pose_spec(base, fingerprints) != pose_spec(cfg, fingerprints)
+    assert model_spec(base, "pose", fingerprints) != model_spec(cfg, "pose", fingerprints)

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from synloc_exp.data.arenas import EXAMPLE_LENS
+from synloc_exp.data.synthetic.arenas import EXAMPLE_LENS
 from synloc_exp.geometry import (
     camera_depth,
     camera_from_lens,

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from synloc_exp.io import atomic_path, atomic_write, config_hash, fingerprint_files, read_json, write_json
+from synloc_exp.io import atomic_path, atomic_write, config_hash, read_json, write_json
 
 
 class Boom(RuntimeError):
@@ -108,28 +108,6 @@ def test_config_hash_ignores_key_order_but_not_values():
 def test_config_hash_resolves_interpolations():
     cfg = OmegaConf.create({"a": 1, "b": "${a}"})
     assert config_hash(cfg) == config_hash({"a": 1, "b": 1})
-
-
-def test_fingerprint_files_follows_content(tmp_path):
-    a, b = tmp_path / "a.bin", tmp_path / "b.bin"
-    a.write_bytes(b"one")
-    b.write_bytes(b"two")
-    first = fingerprint_files([a, b])
-    assert len(first) == 64 and first == fingerprint_files([b, a])
-    b.write_bytes(b"tw0")
-    changed = fingerprint_files([a, b])
-    assert changed != first
-    assert fingerprint_files([a]) != changed
-    b.write_bytes(b"two")
-    assert fingerprint_files([a, b]) == first
-
-
-def test_fingerprint_files_without_content_uses_size_and_mtime(tmp_path):
-    a = tmp_path / "a.bin"
-    a.write_bytes(b"one")
-    first = fingerprint_files([a], content=False)
-    a.write_bytes(b"longer")
-    assert fingerprint_files([a], content=False) != first
 
 
 def test_atomic_write_gives_the_usual_permissions(tmp_path):

@@ -15,7 +15,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import pytest
 
-from synloc_exp.tracking import MlflowTracker
+from synloc_exp.orchestration.tracking import MlflowTracker
 
 
 def _free_port() -> int:

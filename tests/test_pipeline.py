@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from synloc_exp.boxes import xywh_to_xyxy
 from synloc_exp.data import SynLocDataset, load_annotations
 from synloc_exp.data.synthetic import generate
 from synloc_exp.evaluation import evaluate_boxes, evaluate_locsim
 from synloc_exp.geometry import ray_cast_to_ground
-from synloc_exp.pipeline import Localizer, TilingSettings, bbox_bottom_centre, xywh_to_xyxy
+from synloc_exp.inference.localizer import Localizer, TilingSettings, bbox_bottom_centre
 from synloc_exp.tiling import sahi_grid
 
 WIDTH, HEIGHT, SLICE = 480, 270, 160
@@ -218,7 +219,7 @@ def test_unknown_strategy_is_rejected():
 def test_tiny_untrained_models_end_to_end_give_scoreable_results(dataset, strategy):
     import torch
 
-    from synloc_exp.detector.net import YOLODetector
+    from synloc_exp.models.detector import YOLODetector
     from synloc_exp.models.rtmpose import RTMPose
 
     torch.manual_seed(0)
@@ -242,7 +243,7 @@ def test_tiny_untrained_models_end_to_end_give_scoreable_results(dataset, strate
 
 
 def test_baat_statistics_are_reported_when_no_window_grew():
-    from synloc_exp.pipeline import LocalizerStats
+    from synloc_exp.inference.localizer import LocalizerStats
 
     stats = LocalizerStats(frames=2, windows=16, window_area=16 * 100.0, baat_iterations=0, baat_seconds=0.002)
     summary = stats.detection_summary()

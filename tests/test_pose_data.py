@@ -11,23 +11,15 @@ import numpy as np
 import pytest
 import torch
 
+from synloc_exp.boxes import apply_affine, box_to_center_scale, compose_affine, invert_affine, warp_matrices
 from synloc_exp.data import SynLocDataset, dataset_fingerprint, write_annotations
 from synloc_exp.geometry import project_to_image
+from synloc_exp.inference.pose import estimate
 from synloc_exp.models.rtmpose import RTMPose
-from synloc_exp.pose.data import (
-    AugmentSettings,
-    CropSettings,
-    PoseCropDataset,
-    apply_affine,
-    box_to_center_scale,
-    build_crop_cache,
-    compose_affine,
-    invert_affine,
-    warp_matrices,
-)
-from synloc_exp.pose.inference import estimate
-from synloc_exp.pose.metrics import pose_metrics
-from synloc_exp.pose.module import PoseModule, parameter_groups, warmup_cosine
+from synloc_exp.training.optim import parameter_groups, warmup_cosine
+from synloc_exp.training.pose.data import AugmentSettings, CropSettings, PoseCropDataset, build_crop_cache
+from synloc_exp.training.pose.metrics import pose_metrics
+from synloc_exp.training.pose.module import PoseModule
 
 FRAME_W, FRAME_H = 320, 180
 
@@ -197,7 +189,7 @@ def test_augmented_keypoints_follow_the_image(train_cache):
 
 
 def test_unknown_augment_key_is_rejected(fake_root, tmp_path):
-    from synloc_exp.pose.data import PoseDataModule
+    from synloc_exp.training.pose.data import PoseDataModule
 
     with pytest.raises(ValueError, match="rotate_facter"):
         PoseDataModule(fake_root, tmp_path, augment={"rotate_facter": 3})
@@ -241,7 +233,7 @@ def test_parameter_groups_exclude_norms_and_biases_from_decay():
 
 def test_warmup_cosine_schedule():
     opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=1e-4)
-    sched = warmup_cosine(opt, total_steps=100, warmup_steps=10, min_lr=5e-6)
+    sched = warmup_cosine(opt, total_steps=100, warmup_steps=10, warmup_start_factor=1e-3, min_lr=5e-6)
     lrs = []
     for _ in range(100):
         lrs.append(opt.param_groups[0]["lr"])
@@ -257,7 +249,7 @@ def test_training_steps_lower_the_loss_and_update_the_ema(train_cache):
     batch = torch.utils.data.default_collate([PoseCropDataset(train_cache)[i] for i in range(8)])
     opt = torch.optim.AdamW(parameter_groups(module.net, 0.05), lr=2e-3)
     module.net.train()
-    ema_before = module.ema_net.head.cls_x.weight.clone()
+    ema_before = module.ema.average.head.cls_x.weight.clone()
     losses = []
     for _ in range(6):
         loss = module.loss(module.net(batch["image"].float()), batch)
@@ -267,8 +259,8 @@ def test_training_steps_lower_the_loss_and_update_the_ema(train_cache):
         module.on_train_batch_end(None, batch, 0)
         losses.append(loss.item())
     assert losses[-1] < losses[0] * 0.9
-    assert not torch.equal(module.ema_net.head.cls_x.weight, ema_before)
-    assert module.ema_steps.item() == 6
+    assert not torch.equal(module.ema.average.head.cls_x.weight, ema_before)
+    assert module.ema.steps.item() == 6
 
 
 def test_metrics_of_perfect_keypoints(train_cache):
@@ -285,7 +277,7 @@ def test_metrics_of_perfect_keypoints(train_cache):
 
 # ---- the training stage ---------------------------------------------------------------------------------
 def _stage_cfg(root: Path, tmp: Path, epochs: int):
-    from synloc_exp.config import compose
+    from synloc_exp.orchestration.config import compose
 
     return compose(
         [
@@ -312,18 +304,18 @@ def _stage_cfg(root: Path, tmp: Path, epochs: int):
 
 
 def test_train_pose_resumes_from_last_checkpoint(fake_root, tmp_path, caplog):
-    from synloc_exp.pose.inference import load_pose_net
-    from synloc_exp.pose.train import evaluate_pose, train_pose
-    from synloc_exp.tracking import NullTracker
+    from synloc_exp.inference.pose import load_pose_net
+    from synloc_exp.orchestration.models import evaluate_model, train_model
+    from synloc_exp.orchestration.tracking import NullTracker
 
     out = tmp_path / "out"
-    first = train_pose(_stage_cfg(fake_root, tmp_path, 1), out, NullTracker())
+    first = train_model(_stage_cfg(fake_root, tmp_path, 1), "pose", out, NullTracker())
     last = out / "checkpoints" / "last.ckpt"
     assert first.is_file() and last.is_file()
     state = torch.load(last, map_location="cpu", weights_only=True)
     assert state["loops"]["fit_loop"]["epoch_progress"]["current"]["processed"] == 1 and state["global_step"] == 3
-    with caplog.at_level(logging.INFO, logger="synloc_exp.training"):
-        train_pose(_stage_cfg(fake_root, tmp_path, 2), out, NullTracker())
+    with caplog.at_level(logging.INFO, logger="synloc_exp.training.trainer"):
+        train_model(_stage_cfg(fake_root, tmp_path, 2), "pose", out, NullTracker())
     assert any(f"resuming pose training from {last}" in m for m in caplog.messages)
     resumed = torch.load(last, map_location="cpu", weights_only=True)
     # Both epochs done, 3 steps each. (Lightning saves last.ckpt either at the last epoch's end, "epoch" 1,
@@ -331,9 +323,9 @@ def test_train_pose_resumes_from_last_checkpoint(fake_root, tmp_path, caplog):
     assert resumed["loops"]["fit_loop"]["epoch_progress"]["current"]["processed"] == 2
     assert resumed["global_step"] == 6
     # Rerunning a finished training trains nothing and returns its checkpoint.
-    assert train_pose(_stage_cfg(fake_root, tmp_path, 2), out, NullTracker()).is_file()
+    assert train_model(_stage_cfg(fake_root, tmp_path, 2), "pose", out, NullTracker()).is_file()
     assert torch.load(last, map_location="cpu", weights_only=True)["global_step"] == 6
-    metrics = evaluate_pose(_stage_cfg(fake_root, tmp_path, 2), last, "val")
+    metrics = evaluate_model(_stage_cfg(fake_root, tmp_path, 2), "pose", last, "val")
     assert {"val/world_err_median", "val/px_err_pelvis_median", "val/loss"} <= set(metrics)
     net = load_pose_net(last)
     assert net.input_size == (64, 96)
@@ -343,13 +335,13 @@ def test_train_pose_model_depends_on_the_seed_alone(fake_root, tmp_path, assert_
     """What ran before in the process (an earlier stage drawing random numbers) does not change the model."""
     from omegaconf import OmegaConf
 
-    from synloc_exp.pose.train import train_pose
-    from synloc_exp.tracking import NullTracker
+    from synloc_exp.orchestration.models import train_model
+    from synloc_exp.orchestration.tracking import NullTracker
 
     def trained(name: str, seed: int) -> dict[str, torch.Tensor]:
         cfg = _stage_cfg(fake_root, tmp_path, 1)
         OmegaConf.update(cfg, "seed", seed)
-        checkpoint = train_pose(cfg, tmp_path / name, NullTracker())
+        checkpoint = train_model(cfg, "pose", tmp_path / name, NullTracker())
         return torch.load(checkpoint, map_location="cpu", weights_only=True)["state_dict"]
 
     assert_seeded_by_config(trained)

@@ -302,11 +302,11 @@ POSE_CONFIGS = sorted(p.stem for p in (Path(__file__).resolve().parents[1] / "co
 def test_pose_config_composes_and_instantiates(name, tmp_path):
     from hydra.utils import instantiate
 
-    from synloc_exp.config import compose
-    from synloc_exp.pose.train import build_module
+    from synloc_exp.orchestration.config import compose
+    from synloc_exp.orchestration.models import build_module
 
     cfg = compose(["task=train_pose", f"pose={name}"])
-    module = build_module(cfg)
+    module = build_module(cfg, "pose")
     w, h = cfg.pose.input_size
     assert module.net.input_size == (w, h) and module.codec.bins == (2 * w, 2 * h)
     data = instantiate(cfg.pose.data, root=str(tmp_path), cache_dir=str(tmp_path), _convert_="all")
@@ -315,7 +315,7 @@ def test_pose_config_composes_and_instantiates(name, tmp_path):
 
 
 def test_paper_pose_preset_is_rtmpose_x_at_288x384():
-    from synloc_exp.config import compose
+    from synloc_exp.orchestration.config import compose
 
     cfg = compose(["task=train_pose", "pose=rtmpose_x"])
     assert list(cfg.pose.input_size) == [288, 384]

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from synloc_exp.io import read_json
-from synloc_exp.stages import MANIFEST, StageCache, stage_key
+from synloc_exp.orchestration.stages import MANIFEST, StageCache, stage_key
 
 SPEC = {"model": {"depth": 2, "width": 8}, "data": "abc"}
 

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from synloc_exp.summary import render
-from synloc_exp.sweep import collect_results, result_label
+from synloc_exp.orchestration.sweep import collect_results, result_label
+from synloc_exp.reporting.summary import render
 
 RESULTS = {
     "C": {"test/map_locsim": 0.80, "test/box_AP": 0.61, "test/box_AP_S": 0.40},

@@ -11,8 +11,8 @@ import pytest
 from pycocotools.coco import COCO
 
 from synloc_exp.data import annotation_path, image_dir, load_annotations, validate_annotations
-from synloc_exp.data.arenas import EXAMPLE_LENS, check_arena_splits, make_arena, make_arenas
 from synloc_exp.data.synthetic import DEFAULT_ARENA_SPLITS, MANIFEST, dataset_root, ensure_dataset, generate
+from synloc_exp.data.synthetic.arenas import EXAMPLE_LENS, NUM_ARENAS, check_arena_splits, make_arena
 from synloc_exp.geometry import camera_from_lens, camera_position, project_to_image, ray_cast_to_ground
 
 SMOKE = {
@@ -122,7 +122,7 @@ def test_arenas_are_held_out_per_split(smoke_root):
 
 
 def test_arena_cameras_follow_the_benchmark():
-    for arena in make_arenas(0):
+    for arena in (make_arena(0, index) for index in range(NUM_ARENAS)):
         position = camera_position(arena.camera_matrix)
         half_width = arena.pitch_width / 2
         assert 6.0 <= position[2] <= 25.0
@@ -143,8 +143,8 @@ def test_arena_cameras_follow_the_benchmark():
         assert 5.0 < np.linalg.norm(pixels[0] - pixels[1]) < 20.0
 
 
-def test_arena_is_independent_of_the_number_of_arenas():
-    np.testing.assert_array_equal(make_arena(3, 5).camera_matrix, make_arenas(3, 8)[5].camera_matrix)
+def test_arena_depends_on_its_seed():
+    np.testing.assert_array_equal(make_arena(3, 5).camera_matrix, make_arena(3, 5).camera_matrix)
     assert not np.allclose(make_arena(3, 5).camera_matrix, make_arena(4, 5).camera_matrix)
 
 
@@ -176,7 +176,7 @@ def test_ensure_dataset_reuses_and_redoes_a_killed_split(tmp_path, monkeypatch):
     before = _digest(root)
     assert any(name.startswith("challenge/") for name in before)
 
-    import synloc_exp.data.synthetic as synthetic
+    import synloc_exp.data.synthetic.build as synthetic
 
     def no_generation(*args, **kwargs):
         raise AssertionError("a complete dataset was generated again")
@@ -201,7 +201,7 @@ def test_draw_ground_truth_and_montage(smoke_root):
     from matplotlib.figure import Figure
 
     from synloc_exp.data import SynLocDataset
-    from synloc_exp.visualize import draw_ground_truth, montage
+    from synloc_exp.reporting.visualize import draw_ground_truth, montage
 
     dataset = SynLocDataset(smoke_root, "val")
     frame = dataset[0]
@@ -215,9 +215,9 @@ def test_draw_ground_truth_and_montage(smoke_root):
 
 
 def test_generate_data_task(tmp_path):
-    from synloc_exp.config import compose
+    from synloc_exp.orchestration.config import compose
+    from synloc_exp.orchestration.tracking import NullTracker
     from synloc_exp.tasks.generate_data import run
-    from synloc_exp.tracking import NullTracker
 
     overrides = [
         "task=generate_data",

@@ -12,9 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from synloc_exp.tiling import (
-    baat_stats,
     baat_windows,
-    clip_boxes,
     expand_windows,
     letterbox_params,
     merge_detections,
@@ -118,7 +116,7 @@ def frames_with_boxes(draw):
     bw = draw(st.lists(st.floats(0, 250, allow_nan=False), min_size=n, max_size=n))
     bh = draw(st.lists(st.floats(0, 250, allow_nan=False), min_size=n, max_size=n))
     boxes = np.stack([x1, y1, np.add(x1, bw), np.add(y1, bh)], axis=1) if n else np.zeros((0, 4))
-    boxes = clip_boxes(boxes, width, height)
+    boxes = np.clip(boxes, 0.0, [width, height, width, height])
     scores = np.asarray(draw(st.lists(st.floats(0, 1), min_size=n, max_size=n)))
     return width, height, slice_size, overlap, boxes, scores
 
@@ -206,7 +204,7 @@ def test_baat_clamps_to_the_image_and_handles_boxes_outside_it():
     boxes = np.array([[-30.0, 250.0, 20.0, 330.0], [940.0, 500.0, 990.0, 560.0]])
     windows, iterations = baat_windows(960, 540, boxes, 320, 0.2)
     assert np.all(windows[:, :2] >= 0) and np.all(windows[:, 2] <= 960) and np.all(windows[:, 3] <= 540)
-    assert not partial_containment(windows, clip_boxes(boxes, 960, 540)).any()
+    assert not partial_containment(windows, np.clip(boxes, 0.0, [960, 540, 960, 540])).any()
     assert iterations >= 1
 
 
@@ -214,18 +212,6 @@ def test_baat_without_boxes_is_the_grid():
     windows, iterations = baat_windows(480, 270, np.zeros((0, 4)), 160, 0.2)
     np.testing.assert_array_equal(windows, sahi_grid(480, 270, 160, 0.2))
     assert iterations == 0
-
-
-def test_baat_stats():
-    windows = np.array([[0, 0, 10, 10], [0, 0, 10, 10], [5, 5, 25, 15]])
-    stats = baat_stats(windows, iterations=2)
-    assert stats == {
-        "num_windows": 3.0,
-        "num_unique_windows": 2.0,
-        "mean_window_area": 400 / 3,
-        "max_window_area": 200.0,
-        "iterations": 2.0,
-    }
 
 
 @pytest.mark.parametrize(

@@ -22,7 +22,7 @@ import sskit
 import torch
 
 # lens.json of the devkit's example scene (data only; no synloc_exp code is used to make the fixture).
-from synloc_exp.data.arenas import EXAMPLE_LENS
+from synloc_exp.data.synthetic.arenas import EXAMPLE_LENS
 
 OUT = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "geometry" / "devkit_cases.json"
 SIZES = [(3840, 2160), (1920, 1080), (960, 540)]

@@ -11,7 +11,7 @@ monitor: val/AP
 monitor_mode: max
 
 net:
-  _target_: synloc_exp.detector.net.YOLODetector
+  _target_: synloc_exp.models.detector.YOLODetector
   deepen_factor: 0.167
   widen_factor: 0.25
   num_classes: 1
@@ -20,21 +20,21 @@ net:
   backbone_weights: null   # a local CSPNeXt checkpoint (mmdet keys, `backbone.` prefix ok); never downloaded
 
 module:
-  _target_: synloc_exp.detector.module.DetectorModule
+  _target_: synloc_exp.training.detector.module.DetectorModule
   optimizer:
     _target_: torch.optim.AdamW
     _partial_: true
     lr: 2.0e-3
     weight_decay: 0.05       # not applied to norms and biases
   scheduler:
-    _target_: synloc_exp.detector.module.warmup_cosine
+    _target_: synloc_exp.training.optim.warmup_cosine
     _partial_: true
     warmup_steps: 500
     min_lr_ratio: 0.05
   loss:
-    _target_: synloc_exp.detector.loss.DetectionLoss
+    _target_: synloc_exp.training.detector.loss.DetectionLoss
     assigner:
-      _target_: synloc_exp.detector.assigner.TaskAlignedAssigner
+      _target_: synloc_exp.training.detector.assigner.TaskAlignedAssigner
       topk: 10
       alpha: 0.5
       beta: 6.0
@@ -51,7 +51,7 @@ module:
   ema_gamma: 2000
 
 data:
-  _target_: synloc_exp.detector.data.DetectorDataModule
+  _target_: synloc_exp.training.detector.data.DetectorDataModule
   train_domain: ${..train_domain}
   input_size: ${..input_size}
   train_split: train

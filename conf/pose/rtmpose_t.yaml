@@ -26,14 +26,14 @@ net:
   feature_stride: 32       # the backbone map the head reads (RTMPose: 32, the last stage)
 
 module:
-  _target_: synloc_exp.pose.module.PoseModule
+  _target_: synloc_exp.training.pose.module.PoseModule
   optimizer:
     _target_: torch.optim.AdamW
     _partial_: true
     lr: 1.0e-4
     weight_decay: 0.05
   scheduler:
-    _target_: synloc_exp.pose.module.warmup_cosine
+    _target_: synloc_exp.training.optim.warmup_cosine
     _partial_: true
     warmup_steps: 1000
     warmup_start_factor: 1.0e-3
@@ -51,7 +51,7 @@ module:
   decode_beta: ${..inference.decode_beta}
 
 data:
-  _target_: synloc_exp.pose.data.PoseDataModule
+  _target_: synloc_exp.training.pose.data.PoseDataModule
   train_split: train
   val_split: val
   test_split: test

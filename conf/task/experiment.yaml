@@ -1,7 +1,7 @@
 # @package task
 # One experiment end to end (selected by +experiment=NAME, which also picks this task).
 name: experiment
-fn: synloc_exp.experiment.run
+fn: synloc_exp.tasks.experiment.run
 experiment: null
 # Localized and evaluated; the score threshold is chosen on `threshold_split` (best F1 at tau 1) and
 # applied unchanged to the others, as on the evaluation server.

@@ -13,9 +13,9 @@ import sys
 import hydra
 from omegaconf import DictConfig
 
-from synloc_exp.config import register_resolvers
-from synloc_exp.paths import config_dir
-from synloc_exp.runner import run_task
+from synloc_exp.orchestration.config import register_resolvers
+from synloc_exp.orchestration.paths import config_dir
+from synloc_exp.orchestration.runner import run_task
 
 log = logging.getLogger("synloc_exp")
 

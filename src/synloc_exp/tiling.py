@@ -233,28 +233,6 @@ def baat_windows(
     return expand_windows(grid, boxes, width, height, delta=delta, max_iter=max_iter)
 
 
-def baat_stats(windows, iterations: int = 0) -> dict[str, float]:
-    """Figures to report per frame for a tiling.
-
-    Args:
-        windows: (N, 4) xyxy.
-        iterations: expansion rounds (0 for a fixed grid).
-
-    Returns:
-        ``num_windows``, ``num_unique_windows``, ``mean_window_area`` (pixels^2), ``max_window_area`` and
-        ``iterations``.
-    """
-    win = np.asarray(windows, dtype=np.int64).reshape(-1, 4)
-    areas = (win[:, 2] - win[:, 0]) * (win[:, 3] - win[:, 1])
-    return {
-        "num_windows": float(len(win)),
-        "num_unique_windows": float(len(np.unique(win, axis=0))),
-        "mean_window_area": float(areas.mean()) if len(win) else 0.0,
-        "max_window_area": float(areas.max()) if len(win) else 0.0,
-        "iterations": float(iterations),
-    }
-
-
 def _overlap(a: np.ndarray, b: np.ndarray, metric: str) -> np.ndarray:
     """IOU or IOS of broadcastable (..., 4) xyxy arrays; 0 where the denominator is 0, as SAHI does."""
     iw = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
@@ -456,9 +434,3 @@ def unletterbox_boxes(boxes, scale, pad) -> np.ndarray:
     p = np.asarray(pad, dtype=np.float64)
     s = np.asarray(scale, dtype=np.float64)[..., None]
     return (b - np.concatenate([p, p], axis=-1)) / s
-
-
-def clip_boxes(boxes, width: int, height: int) -> np.ndarray:
-    """Clip (N, 4) xyxy boxes to the image; returns (N, 4) float64."""
-    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-    return np.clip(b, 0.0, np.array([width, height, width, height], dtype=np.float64))

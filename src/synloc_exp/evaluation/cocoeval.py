@@ -22,19 +22,21 @@ import numpy as np
 from pycocotools.coco import COCO
 from pycocotools.cocoeval import COCOeval
 
+from synloc_exp.evaluation.inputs import (
+    check_image_ids,
+    images_by_id,
+    load_gt,
+    load_results,
+    numeric_column,
+    result_where,
+)
 from synloc_exp.evaluation.locsim import (
     AREA_ALL,
     POSITION_PITCH,
     Accumulated,
-    check_image_ids,
     detection_positions,
-    images_by_id,
-    load_gt,
-    load_results,
     locsim,
-    numeric_column,
     result_areas,
-    result_where,
     summarize,
 )
 

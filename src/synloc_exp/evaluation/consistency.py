@@ -22,16 +22,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from synloc_exp.evaluation.locsim import (
+from synloc_exp.evaluation.inputs import (
     EvaluationInputError,
     annotation_where,
     images_by_id,
     keypoint_column,
     load_gt,
     load_results,
-    match_locsim,
     result_where,
 )
+from synloc_exp.evaluation.locsim import match_locsim
 from synloc_exp.geometry import camera_position, project_to_image
 
 PELVIS, GROUND = 0, 1

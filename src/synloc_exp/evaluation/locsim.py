@@ -19,12 +19,24 @@ serves as the second, loop-based implementation the tests compare against.
 from __future__ import annotations
 
 import logging
-import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from synloc_exp.evaluation.inputs import (
+    EvaluationInputError,
+    annotation_where,
+    check_image_ids,
+    field_error,
+    images_by_id,
+    keypoint_column,
+    load_gt,
+    load_results,
+    numeric_column,
+    result_where,
+)
 
 log = logging.getLogger(__name__)
 
@@ -84,92 +96,6 @@ def locsim(dist2: np.ndarray, tau: float = 1.0) -> np.ndarray:
     """LocSim of squared ground distances (any shape): 1 at distance 0, 0.05 at distance ``tau`` metres."""
     # Same expression and operation order as the devkit, so the values are bit for bit equal.
     return np.exp(np.log(0.05) * dist2 / tau**2)
-
-
-class EvaluationInputError(ValueError):
-    """Ground truth or results that cannot be evaluated; the message names the source, entry and field."""
-
-
-def load_results(results, source: str | None = None) -> tuple[list[dict], str]:
-    """A results file (json list) or an in-memory list -> ``(list of result dicts, source name)``."""
-    if isinstance(results, str | os.PathLike):
-        from synloc_exp.io import read_json
-
-        path = os.fspath(results)
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"results file not found: {path}")
-        data = read_json(path)
-        source = source or path
-    else:
-        data = results
-        source = source or "<results>"
-    if not isinstance(data, list | tuple):
-        raise EvaluationInputError(f"{source}: expected a json list of detections, got {type(data).__name__}")
-    for index, item in enumerate(data):
-        if not isinstance(item, Mapping):
-            raise EvaluationInputError(f"{source}: results[{index}]: expected a dict, got {type(item).__name__}")
-    return list(data), source
-
-
-def load_gt(gt) -> tuple[Mapping, str]:
-    """An annotation file (validated by ``synloc_exp.data.load_annotations``) or a loaded dict."""
-    if isinstance(gt, str | os.PathLike):
-        from synloc_exp.data import load_annotations
-
-        return load_annotations(gt), os.fspath(gt)
-    if not isinstance(gt, Mapping):
-        raise EvaluationInputError(f"ground truth: expected a path or a COCO dict, got {type(gt).__name__}")
-    for field in ("images", "annotations"):
-        if not isinstance(gt.get(field), list):
-            raise EvaluationInputError(f"<ground truth>: top level: field {field!r}: expected a list")
-    return gt, "<ground truth>"
-
-
-def result_where(index: int, item: Mapping) -> str:
-    return f"results[{index}] (image_id {item.get('image_id', '?')})"
-
-
-def annotation_where(index: int, item: Mapping) -> str:
-    return f"annotations[{index}] (id {item.get('id', '?')})"
-
-
-def field_error(source: str, where: str, item: Mapping, field: str, expected: str) -> EvaluationInputError:
-    shown = repr(item.get(field, "<missing>"))
-    shown = shown if len(shown) <= 80 else shown[:77] + "..."
-    return EvaluationInputError(f"{source}: {where}: field {field!r}: expected {expected}, got {shown}")
-
-
-def numeric_column(
-    items: Sequence[Mapping],
-    field: str,
-    width: int | None,
-    source: str,
-    expected: str,
-    where: Callable[[int, Mapping], str],
-) -> np.ndarray:
-    """Stack ``item[field]`` of every item into a float64 array (D,) or (D, width) of finite numbers.
-
-    On bad input the first offending entry is named, ``where(position_in_items, item)`` saying where it is.
-    """
-    if not items:
-        return np.zeros((0,) if width is None else (0, width))
-    try:
-        values = np.asarray([item[field] for item in items], dtype=np.float64)
-        if width is not None:
-            values = values.reshape(len(items), -1)
-        if (values.shape[1] == width if width is not None else values.ndim == 1) and np.isfinite(values).all():
-            return values
-    except (KeyError, TypeError, ValueError):
-        pass
-    for index, item in enumerate(items):
-        try:
-            value = np.asarray(item[field], dtype=np.float64)
-            ok = bool(np.isfinite(value).all()) and (value.size == width if width else value.ndim == 0)
-        except (KeyError, TypeError, ValueError):
-            ok = False
-        if not ok:
-            raise field_error(source, where(index, item), item, field, expected)
-    raise field_error(source, where(0, items[0]), items[0], field, expected)
 
 
 def normalized_pixels_float32(pixels_uv: np.ndarray, width: np.ndarray, height: np.ndarray) -> np.ndarray:
@@ -348,21 +274,6 @@ def prepare(
     )
 
 
-def images_by_id(gt: Mapping) -> dict[int, Mapping]:
-    return {int(image["id"]): image for image in gt["images"]}
-
-
-def check_image_ids(results: Sequence[Mapping], image_ids, results_source: str, gt_source: str) -> None:
-    """Reject results whose ``image_id`` is missing or not an image of the ground truth (as COCO does)."""
-    known = set(image_ids)
-    unknown = sorted({r.get("image_id") for r in results} - known, key=repr)
-    if unknown:
-        shown = ", ".join(map(repr, unknown[:5])) + (", ..." if len(unknown) > 5 else "")
-        raise EvaluationInputError(
-            f"{results_source}: {len(unknown)} image_id value(s) not in the ground truth {gt_source}: {shown}"
-        )
-
-
 def detection_positions(
     items: Sequence[Mapping],
     images: Sequence[Mapping] | None,
@@ -417,33 +328,6 @@ def detection_positions(
         field = "keypoints" if position == POSITION_KEYPOINT else "bbox"
         raise field_error(source, where(j, items[j]), items[j], field, "a point whose viewing ray meets the ground")
     return xy
-
-
-def keypoint_column(
-    items: Sequence[Mapping], k: int, source: str, where: Callable[[int, Mapping], str] = result_where
-) -> np.ndarray:
-    """(D, 2) pixels of keypoint ``k`` of each item's ``keypoints`` (flat ``[u, v, s, ...]`` or nested)."""
-    expected = f"[u, v, s, ...] (flat or nested) with finite keypoint {k}"
-    try:
-        flat = np.asarray([item["keypoints"] for item in items], dtype=np.float64).reshape(len(items), -1)
-        if flat.shape[1] % 3 == 0 and flat.shape[1] >= 3 * (k + 1):
-            uv = flat[:, 3 * k : 3 * k + 2]
-            if np.isfinite(uv).all():
-                return uv
-    except (KeyError, TypeError, ValueError):
-        pass
-    for j, item in enumerate(items):
-        try:
-            kp = np.asarray(item["keypoints"], dtype=np.float64).reshape(-1)
-            ok = kp.size % 3 == 0 and kp.size >= 3 * (k + 1) and bool(np.isfinite(kp[3 * k : 3 * k + 2]).all())
-        except (KeyError, TypeError, ValueError):
-            ok = False
-        if not ok:
-            raise field_error(source, where(j, item), item, "keypoints", expected)
-    # Every entry is valid on its own but they differ in length: take them one by one.
-    return np.asarray(
-        [np.asarray(item["keypoints"], dtype=np.float64).reshape(-1)[3 * k : 3 * k + 2] for item in items]
-    )
 
 
 def _segments(group: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -629,7 +513,7 @@ def _evaluate_prepared(prep: Prepared, tau: float, score_threshold: float | None
     return stats
 
 
-def _position_mode(position_from_keypoint_index: int | None, bbox: bool) -> tuple[str, int | None]:
+def position_mode(position_from_keypoint_index: int | None, bbox: bool) -> tuple[str, int | None]:
     if bbox:
         return POSITION_BBOX, None
     if position_from_keypoint_index is None:
@@ -637,7 +521,7 @@ def _position_mode(position_from_keypoint_index: int | None, bbox: bool) -> tupl
     return POSITION_KEYPOINT, int(position_from_keypoint_index)
 
 
-def _evaluate(
+def locsim_statistics(
     gt,
     results,
     *,
@@ -645,78 +529,15 @@ def _evaluate(
     score_threshold: float | None,
     position_from_keypoint_index: int | None,
     bbox: bool,
-    backend: str,
 ) -> dict[str, float]:
+    """The vectorized LocSim statistics (:func:`synloc_exp.evaluation.evaluate_locsim`'s, its default backend)."""
     if tau <= 0:
         raise ValueError(f"tau must be a positive distance in metres, got {tau}")
     gt_data, gt_source = load_gt(gt)
     items, source = load_results(results)
-    position, k = _position_mode(position_from_keypoint_index, bbox)
-    if backend == "pycocotools":
-        from synloc_exp.evaluation.cocoeval import evaluate_locsim_pycocotools
-
-        return evaluate_locsim_pycocotools(
-            gt_data,
-            items,
-            tau=tau,
-            score_threshold=score_threshold,
-            position=position,
-            keypoint_index=k,
-            gt_source=gt_source,
-            results_source=source,
-        )
-    if backend != "vectorized":
-        raise ValueError(f"backend must be 'vectorized' or 'pycocotools', got {backend!r}")
+    position, k = position_mode(position_from_keypoint_index, bbox)
     prep = prepare(gt_data, items, position=position, keypoint_index=k, gt_source=gt_source, results_source=source)
     return _evaluate_prepared(prep, tau, score_threshold)
-
-
-def evaluate_locsim(
-    gt,
-    results,
-    *,
-    tau: float = 1.0,
-    score_threshold: float | None = None,
-    position_from_keypoint_index: int | None = None,
-    backend: str = "vectorized",
-) -> dict[str, float]:
-    """mAP-LocSim and the devkit's thresholded statistics, equal to ``sskit.coco.LocSimCOCOeval``.
-
-    ``gt``: an annotation file path or a loaded COCO dict. ``results``: a json file path or a list of
-    ``{image_id, category_id, score, position_on_pitch | keypoints}``. ``position_from_keypoint_index``: take
-    the position by ray casting that keypoint (flat ``[u, v, s, ...]`` or nested) instead of
-    ``position_on_pitch``. ``score_threshold``: None picks the best-F1 threshold as the devkit does.
-
-    Returns :data:`LOCSIM_KEYS` as floats: ``map_locsim`` (AP over LocSim 0.50:0.05:0.95), ``ap50_locsim``,
-    ``ap75_locsim``, ``ar_locsim`` (AR at 100 detections), and at LocSim 0.5 and the threshold
-    ``precision``, ``recall``, ``f1``, ``score_threshold``, ``frame_accuracy``; plus ``num_gt`` and
-    ``num_detections`` (evaluated, after the 100-per-image cap). ``backend="pycocotools"`` runs the slower
-    loop-based evaluator built on pycocotools (same numbers).
-    """
-    return _evaluate(
-        gt,
-        results,
-        tau=tau,
-        score_threshold=score_threshold,
-        position_from_keypoint_index=position_from_keypoint_index,
-        bbox=False,
-        backend=backend,
-    )
-
-
-def evaluate_bbox_surrogate(
-    gt, results, *, tau: float = 1.0, score_threshold: float | None = None, backend: str = "vectorized"
-) -> dict[str, float]:
-    """The "bbox surrogate" baseline: position = box bottom centre ray-cast (``BBoxLocSimCOCOeval``)."""
-    return _evaluate(
-        gt,
-        results,
-        tau=tau,
-        score_threshold=score_threshold,
-        position_from_keypoint_index=None,
-        bbox=True,
-        backend=backend,
-    )
 
 
 def match_locsim(
@@ -734,7 +555,7 @@ def match_locsim(
     """
     gt_data, gt_source = load_gt(gt)
     items, source = load_results(results)
-    position, k = _position_mode(position_from_keypoint_index, False)
+    position, k = position_mode(position_from_keypoint_index, False)
     prep = prepare(gt_data, items, position=position, keypoint_index=k, gt_source=gt_source, results_source=source)
     match = greedy_match(prep, tau, np.asarray([locsim_threshold]))[0]
     hit = match >= 0

@@ -14,10 +14,10 @@ import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 
-from synloc_exp.evaluation.locsim import (
+from synloc_exp.evaluation.evaluate import evaluate_locsim
+from synloc_exp.evaluation.inputs import (
     EvaluationInputError,
     check_image_ids,
-    evaluate_locsim,
     images_by_id,
     keypoint_column,
     load_gt,
@@ -25,10 +25,11 @@ from synloc_exp.evaluation.locsim import (
     numeric_column,
     result_where,
 )
+from synloc_exp.io import atomic_path, read_json
 
-# Where a score threshold is looked for in a metrics dict, in order: evaluate_locsim's own key, then the
-# key the evaluate task logs for tau = 1 (the threshold the protocol carries over).
-THRESHOLD_KEYS = ("score_threshold", "locsim_tau1/score_threshold")
+# Where a score threshold is looked for in a metrics dict, in order: evaluate_locsim's own key (and a
+# submission's metadata.json), then the val split's in a metrics.json of the experiment or task=evaluate.
+THRESHOLD_KEYS = ("score_threshold", "val/score_threshold")
 SUBMISSION_FIELDS = ("image_id", "category_id", "score", "position_on_pitch", "keypoints", "bbox")
 
 
@@ -37,8 +38,6 @@ def val_score_threshold(val_metrics) -> float:
     ``metrics.json``, or a submission's ``metadata.json``)."""
     source = "<val metrics>"
     if isinstance(val_metrics, str | os.PathLike):
-        from synloc_exp.io import read_json
-
         source = os.fspath(val_metrics)
         if not os.path.isfile(source):
             raise FileNotFoundError(f"val metrics file not found: {source}")
@@ -127,8 +126,6 @@ def export_submission(
     metadata: dict[str, float | int] = {"score_threshold": float(score_threshold)}
     if position_from_keypoint_index is not None:
         metadata["position_from_keypoint_index"] = int(position_from_keypoint_index)
-    from synloc_exp.io import atomic_path
-
     out_path = Path(out_path)
     with atomic_path(out_path) as tmp:
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as archive:

@@ -19,6 +19,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
+from synloc_exp.boxes import xywh_to_xyxy
 from synloc_exp.geometry import ray_cast_to_ground
 from synloc_exp.tiling import baat_windows, merge_detections, sahi_grid, shift_boxes
 
@@ -126,11 +127,6 @@ def _collate(frames: list[dict]) -> list[dict]:
     return frames
 
 
-def xywh_to_xyxy(boxes) -> np.ndarray:
-    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-    return np.concatenate([boxes[:, :2], boxes[:, :2] + boxes[:, 2:]], axis=1)
-
-
 def gt_boxes(frame: dict) -> tuple[np.ndarray, np.ndarray]:
     """The ground-truth boxes of a frame with score 1: the upper-bound strategy."""
     boxes = xywh_to_xyxy([ann["bbox"] for ann in frame["annotations"]])
@@ -193,7 +189,7 @@ class Localizer:
 
     # -- detection ---------------------------------------------------------------------------------
     def _detect(self, images: list[np.ndarray], score_threshold: float) -> list[tuple[np.ndarray, np.ndarray]]:
-        from synloc_exp.detector.inference import detect
+        from synloc_exp.inference.detector import detect
 
         return detect(
             self.detector,
@@ -286,7 +282,7 @@ class Localizer:
                 centre = np.stack([(b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2], axis=1)
                 out.append((np.stack([centre, bottom], axis=1), np.ones((len(b), 2))))
             return out
-        from synloc_exp.pose.inference import estimate
+        from synloc_exp.inference.pose import estimate
 
         if self.pose is None:
             raise ValueError("pipeline.position='keypoint' needs a pose model")

@@ -9,30 +9,23 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 from torch import nn
 
+from synloc_exp.boxes import apply_affine, box_to_center_scale, invert_affine, warp_matrices
+from synloc_exp.inference.checkpoints import read_network
 from synloc_exp.models.rtmpose import RTMPose
 from synloc_exp.models.simcc import SimCCCodec, flip_average
-from synloc_exp.pose.data import apply_affine, box_to_center_scale, invert_affine, warp_matrices
 
 
 def load_pose_net(checkpoint_path: str | os.PathLike, use_ema: bool = True) -> RTMPose:
     """An :class:`RTMPose` in eval mode from a ``train_pose`` checkpoint (its EMA weights when present)."""
-    path = Path(checkpoint_path)
-    if not path.is_file():
-        raise FileNotFoundError(f"pose checkpoint not found: {path}")
-    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    if "net_config" not in checkpoint:
-        raise ValueError(f"{path}: not a train_pose checkpoint (no 'net_config' entry)")
-    net = RTMPose(**checkpoint["net_config"])
-    state = checkpoint["state_dict"]
-    prefix = "ema_net." if use_ema and any(k.startswith("ema_net.") for k in state) else "net."
-    net.load_state_dict({k.removeprefix(prefix): v for k, v in state.items() if k.startswith(prefix)})
+    config, state = read_network(checkpoint_path, "net_config", "pose", use_ema=use_ema)
+    net = RTMPose(**config)
+    net.load_state_dict(state)
     return net.eval()
 
 

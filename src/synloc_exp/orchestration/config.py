@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 from omegaconf import DictConfig, OmegaConf
 
-from synloc_exp.paths import config_dir, default_tracking_uri, project_root
+from synloc_exp.orchestration.paths import config_dir, default_tracking_uri, project_root
 
 
 def register_resolvers() -> None:

@@ -1,8 +1,9 @@
-"""The detector training stage: ``train_detector(cfg, out_dir, tracker) -> checkpoint`` and its evaluation.
+"""The models from the config: ``train_model(cfg, "detector" | "pose", out_dir, tracker)``, ``evaluate_model``
+of a finished checkpoint, and ``build_localizer`` over trained checkpoints.
 
-Hydra wiring only: the ``detector`` config group holds ``net``, ``module`` and ``data`` nodes (``_target_``)
-and Trainer overrides; the library classes know nothing about it. Training resumes from
-``out_dir/checkpoints/last.ckpt`` when present (an interrupted run also saves one on the way out);
+Hydra wiring only: the ``detector`` and ``pose`` config groups hold ``net``, ``module`` and ``data`` nodes
+(``_target_``) and Trainer overrides; the training layer's classes know nothing about them. Training resumes
+from ``out_dir/checkpoints/last.ckpt`` when present (an interrupted run also saves one on the way out);
 checkpoints are written atomically, so a killed run never leaves a truncated ``last.ckpt`` behind.
 """
 
@@ -11,77 +12,110 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+import lightning as L
 from hydra.utils import instantiate
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
-from synloc_exp.detector.data import DetectorDataModule
-from synloc_exp.detector.module import DetectorModule
-from synloc_exp.runner import seed_all
-from synloc_exp.training import evaluate_checkpoint, fit_resuming
+from synloc_exp.data.sources import data_root, resolve_scale
+from synloc_exp.inference.detector import load_detector
+from synloc_exp.inference.localizer import Localizer, TilingSettings
+from synloc_exp.inference.pose import load_pose_net
+from synloc_exp.models.convert_mmpose import load_mmpose_weights
+from synloc_exp.orchestration.specs import training_splits
+from synloc_exp.training.trainer import evaluate_checkpoint, fit_resuming, seed_all
 
 log = logging.getLogger(__name__)
 
-
-def detector_cfg(cfg: DictConfig) -> DictConfig:
-    if "detector" not in cfg:
-        raise ValueError("config has no 'detector' node: add `detector: default` to the defaults (+detector=default)")
-    return cfg.detector
+MODELS = ("detector", "pose")
 
 
-def build_module(cfg: DictConfig) -> DetectorModule:
-    """The DetectorModule of ``cfg.detector`` (the net, optimizer and scheduler partials, the loss)."""
-    detector = detector_cfg(cfg)
-    net = instantiate(detector.net)
-    module = instantiate(detector.module, net=net, _convert_="all")
-    log.info("detector %s: %.2fM parameters", detector.get("name", "?"), net.num_parameters() / 1e6)
-    return module
+def model_cfg(cfg: DictConfig, model: str) -> DictConfig:
+    """The config node of ``model`` (``detector`` or ``pose``)."""
+    if model not in MODELS:
+        raise ValueError(f"model must be one of {MODELS}, got {model!r}")
+    if model not in cfg:
+        raise ValueError(f"config has no {model!r} node: add `{model}: default` to the defaults (+{model}=default)")
+    return cfg[model]
 
 
-def build_datamodule(cfg: DictConfig, root: Path, domain: str | None = None) -> DetectorDataModule:
-    """The DetectorDataModule of ``cfg.detector.data`` on ``root`` (the SAHI grid from ``cfg.grid``), in
-    ``domain`` when given instead of ``detector.train_domain``; the pixel scale is read from the frames."""
-    from synloc_exp.data.sources import resolve_scale
+def build_module(cfg: DictConfig, model: str) -> L.LightningModule:
+    """The Lightning module of ``cfg.<model>`` (network, optimizer and scheduler partials, loss), the pose
+    network starting from local mmpose weights when ``pose.init_checkpoint`` is set."""
+    node = model_cfg(cfg, model)
+    net = instantiate(node.net, _convert_="all")
+    if model == "pose" and node.get("init_checkpoint"):
+        src_size = node.get("init_input_size")
+        load_mmpose_weights(net, node.init_checkpoint, src_input_size=tuple(src_size) if src_size else None)
+    if model == "detector":
+        log.info("detector %s: %.2fM parameters", node.get("name", "?"), net.num_parameters() / 1e6)
+    return instantiate(node.module, net=net, _convert_="all")
 
-    data = detector_cfg(cfg).data
+
+def build_datamodule(
+    cfg: DictConfig, model: str, root: Path, test_split: str | None = None, domain: str | None = None
+) -> L.LightningDataModule:
+    """The data module of ``cfg.<model>.data`` on ``root``; the pixel scale is read from the frames of its
+    first split. ``test_split``: the split ``trainer.test`` reads; ``domain`` (detector): SAHI crops or whole
+    frames instead of ``detector.train_domain``."""
+    data = model_cfg(cfg, model).data
     images_root = cfg.data.get("images_root")
-    scale = resolve_scale(Path(root), data.train_split or data.val_split, cfg.data.get("scale", 1.0), images_root)
+    scale_split = test_split or data.train_split or data.val_split
+    scale = resolve_scale(Path(root), scale_split, cfg.data.get("scale", 1.0), images_root)
+    common = {"cache_dir": str(cfg.paths.cache_dir), "scale": scale, "images_root": images_root, "_convert_": "all"}
+    if test_split is not None:
+        common["test_split"] = test_split
+    if model == "pose":
+        return instantiate(data, root=str(root), **common)
     return instantiate(
         data,
         data_root=str(root),
         train_domain=domain or data.train_domain,
-        cache_dir=str(cfg.paths.cache_dir),
         slice_size=int(cfg.grid.slice_size),
         overlap=float(cfg.grid.overlap),
-        scale=scale,
-        images_root=images_root,
-        _convert_="all",
+        **common,
     )
 
 
-def train_detector(cfg: DictConfig, out_dir: Path, tracker) -> Path:
-    """Train the detector of ``cfg.detector`` on its training domain; returns the best checkpoint (else last).
-
-    Resumes from ``out_dir/checkpoints/last.ckpt`` when it exists (a finished run returns at once).
-    """
-    from synloc_exp.data.sources import data_root
-
-    detector = detector_cfg(cfg)
-    splits = [s for s in (detector.data.train_split, detector.data.val_split) if s]
-    datamodule = build_datamodule(cfg, data_root(cfg, splits))
+def train_model(cfg: DictConfig, model: str, out_dir: Path, tracker) -> Path:
+    """Train ``cfg.<model>``; returns the best checkpoint (else the last). Resumes from
+    ``out_dir/checkpoints/last.ckpt`` when it exists (a finished run returns at once)."""
+    node = model_cfg(cfg, model)
+    datamodule = build_datamodule(cfg, model, data_root(cfg, training_splits(node)))
     seed_all(cfg.seed)  # the model depends on the seed alone, not on what trained before it in this process
-    return fit_resuming(cfg, detector, "detector", build_module(cfg), datamodule, Path(out_dir), tracker)
+    return fit_resuming(cfg, node, model, build_module(cfg, model), datamodule, Path(out_dir), tracker)
 
 
-def evaluate_detector(
-    cfg: DictConfig, checkpoint: Path, split: str, domain: str | None = None, tracker=None
+def evaluate_model(
+    cfg: DictConfig, model: str, checkpoint: Path, split: str, domain: str | None = None, tracker=None
 ) -> dict[str, float]:
-    """The twelve COCO box statistics of a checkpoint on the samples of ``split`` in ``domain`` (SAHI crops
-    or whole frames; default the training domain), as ``<split>/<domain>/<stat>``."""
-    from synloc_exp.data.sources import data_root
-
-    datamodule = build_datamodule(cfg, data_root(cfg, [split]), domain)
-    datamodule.splits["test"] = split
-    prefix = f"{split}/{datamodule.train_domain}"
+    """The test metrics of a checkpoint on ``split``: the detector's twelve COCO box statistics in ``domain``
+    as ``<split>/<domain>/<stat>``; the pose model's with ground-truth boxes as ``<split>/<metric>``."""
+    datamodule = build_datamodule(cfg, model, data_root(cfg, [split]), test_split=split, domain=domain)
+    prefix = f"{split}/{datamodule.train_domain}" if model == "detector" else split
+    node = model_cfg(cfg, model)
     return evaluate_checkpoint(
-        cfg, detector_cfg(cfg), build_module(cfg), datamodule, checkpoint, prefix, tracker, weights_only=False
+        cfg, node, build_module(cfg, model), datamodule, checkpoint, prefix, tracker, weights_only=model == "pose"
+    )
+
+
+def build_localizer(cfg: DictConfig, detector_checkpoint: Path | None = None, pose_checkpoint: Path | None = None):
+    """The :class:`~synloc_exp.inference.localizer.Localizer` of ``cfg.tiling`` / ``cfg.pipeline`` over the
+    given checkpoints (either may be None where the strategy or the position needs no model)."""
+    p = cfg.pipeline
+    return Localizer(
+        TilingSettings(**OmegaConf.to_container(cfg.tiling, resolve=True)),
+        detector=load_detector(detector_checkpoint) if detector_checkpoint is not None else None,
+        pose=load_pose_net(pose_checkpoint) if pose_checkpoint is not None else None,
+        detector_input_size=cfg.detector.input_size,
+        detector_batch_size=p.detector_batch_size,
+        detector_nms_iou=cfg.detector.inference.nms_iou_threshold,
+        detector_max_detections=cfg.detector.inference.max_detections,
+        pose_batch_size=p.pose_batch_size,
+        pose_decode=cfg.pose.inference.decode,
+        pose_decode_beta=cfg.pose.inference.decode_beta,
+        position=p.position,
+        score_mode=p.score_mode,
+        frames_per_batch=p.frames_per_batch,
+        num_workers=p.num_workers,
+        device=p.device,
     )

@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import importlib
 import logging
-import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from synloc_exp.config import flatten
 from synloc_exp.io import atomic_write
-from synloc_exp.tracking import MlflowTracker, NullTracker, git_commit
+from synloc_exp.orchestration.config import flatten
+from synloc_exp.orchestration.tracking import MlflowTracker, NullTracker, git_commit
+from synloc_exp.training.trainer import seed_all
 
 log = logging.getLogger(__name__)
 
@@ -57,23 +57,6 @@ def save_resolved_config(cfg: DictConfig, output_dir: Path) -> Path:
     with atomic_write(path) as handle:
         handle.write(OmegaConf.to_yaml(cfg, resolve=True))
     return path
-
-
-def seed_all(seed: int) -> None:
-    """Seed Python, numpy and torch, and tell Lightning (data-loader workers derive their seeds from it).
-
-    Lightning's own ``seed_everything`` would import all of Lightning in tasks that never train.
-    """
-    import random
-
-    import numpy as np
-    import torch
-
-    os.environ["PL_GLOBAL_SEED"] = str(seed)
-    os.environ["PL_SEED_WORKERS"] = "1"
-    random.seed(seed)
-    np.random.seed(seed % 2**32)  # noqa: NPY002 - seeds the legacy global state third-party code uses
-    torch.manual_seed(seed)
 
 
 def run_task(cfg: DictConfig, tracker=None) -> dict[str, float]:

@@ -9,17 +9,18 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig
 
+from synloc_exp.data.dataset import SynLocDataset
 from synloc_exp.data.format import annotation_path
 from synloc_exp.data.sources import open_split
+from synloc_exp.evaluation import Evaluation, export_submission, match_locsim, plot_geometric_consistency
 from synloc_exp.io import read_json, write_json
+from synloc_exp.reporting.figures import keypoint_figure, pr_curve_figure, strategy_comparison
 
 log = logging.getLogger(__name__)
 
 
 def pr_curve(gt_path: Path, results: list[dict], tau: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(recall, precision, score) along the score order, from the metric's own matching at LocSim 0.5."""
-    from synloc_exp.evaluation import match_locsim
-
     matched_results, _ = match_locsim(gt_path, results, tau=tau, locsim_threshold=0.5)
     num_gt = len(read_json(gt_path)["annotations"])
     scores = np.array([r["score"] for r in results], dtype=np.float64)
@@ -45,16 +46,13 @@ def log_experiment(
     tracker,
     root: Path,
     predictions: Mapping[str, Path],
-    evaluation: Mapping,
+    evaluation: Evaluation,
     stages: list[dict],
     out_dir: Path,
 ) -> None:
     """Artifacts of one experiment, plus ``result.json`` in the job folder for the sweep summary."""
-    from synloc_exp.evaluation import export_submission, plot_geometric_consistency
-    from synloc_exp.figures import keypoint_figure, pr_curve_figure, strategy_comparison
-
     task = cfg.task
-    threshold = evaluation["threshold"]
+    threshold = evaluation.threshold
     for path in predictions.values():
         tracker.log_artifact(path, "predictions")
     submissions = {}
@@ -66,7 +64,7 @@ def log_experiment(
             tracker.log_artifact(submissions[split], "submission")
     curves = {split: pr_curve(annotation_path(root, split), read_json(path)) for split, path in predictions.items()}
     tracker.log_figure(pr_curve_figure(curves, threshold), "pr_curve.png")
-    for split, consistency in evaluation["consistency"].items():
+    for split, consistency in evaluation.consistency.items():
         tracker.log_figure(plot_geometric_consistency(consistency), f"geometric_consistency_{split}.png")
     split = task.consistency_splits[0] if task.consistency_splits else task.splits[-1]
     frames = pick_frames(open_split(cfg, split, root), task.qualitative_frames)
@@ -85,7 +83,7 @@ def log_experiment(
         {
             "experiment": task.experiment,
             "overrides": job_overrides(),
-            "metrics": evaluation["metrics"],
+            "metrics": evaluation.metrics,
             "threshold": threshold,
             "stages": stages,
             "outputs": {
@@ -110,9 +108,6 @@ def job_overrides() -> list[str]:
 
 def comparison_figure(outputs: Mapping[str, Mapping]):
     """Figure 3 across experiments from their result files (None when there is nothing to compare)."""
-    from synloc_exp.data.dataset import SynLocDataset
-    from synloc_exp.figures import strategy_comparison
-
     if not outputs:
         return None
     first = next(iter(outputs.values()))

@@ -1,9 +1,10 @@
 """``task=evaluate``: score one predictions file, print a table, log metrics, curves and artifacts.
 
-Metric names: ``locsim_tau{1,5}/<key>`` (:data:`~synloc_exp.evaluation.LOCSIM_KEYS`), ``box/<AP...>``,
-``bbox_surrogate_tau{1,5}/<key>`` and ``consistency/<key>``. The threshold protocol: a threshold given or
-taken from a val evaluation is applied unchanged; otherwise the best-F1 threshold at the first tau is
-chosen here and reused for the other taus (as the server applies one submitted threshold to both).
+Metric names and the threshold protocol are :func:`synloc_exp.evaluation.evaluate`'s, the experiment's own:
+``<split>/map_locsim``, ``<split>/map_locsim_tau5``, ``<split>/box_AP_S``, ``<split>/gc_curve_mae_px`` ...
+The threshold is ``task.score_threshold`` when given, else the one in ``task.val_metrics`` (an experiment's or
+this task's ``metrics.json``, or a submission's ``metadata.json``), else the best-F1 one at tau 1 on
+``task.val_predictions`` (val scored alongside, exactly as the experiment does), else on the split itself.
 """
 
 from __future__ import annotations
@@ -13,14 +14,12 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
+from synloc_exp.data import annotation_path
+from synloc_exp.data.sources import data_root
 from synloc_exp.evaluation import (
-    LOCSIM_KEYS,
     REPORTED_KEYS,
-    evaluate_bbox_surrogate,
-    evaluate_boxes,
-    evaluate_locsim,
+    evaluate,
     export_submission,
-    geometric_consistency,
     load_results,
     metrics_table,
     plot_geometric_consistency,
@@ -31,77 +30,53 @@ from synloc_exp.io import write_json
 log = logging.getLogger(__name__)
 
 
-def _enabled(option, available: bool, name: str) -> bool:
-    if option == "auto":
-        return available
-    if option and not available:
-        raise ValueError(f"task.{name}=true but the predictions or ground truth do not allow it")
-    return bool(option)
+def _ground_truth(cfg: DictConfig, splits: list[str]) -> dict[str, Path]:
+    """The annotation files: ``task.gt`` for ``task.split`` when given, the configured data's otherwise."""
+    given = {cfg.task.split: Path(cfg.task.gt)} if cfg.task.gt is not None else {}
+    missing = [s for s in splits if s not in given]
+    root = data_root(cfg, missing) if missing else None
+    paths = {s: given.get(s) or annotation_path(root, s) for s in splits}
+    for split, path in paths.items():
+        log.info("ground truth of %s: %s", split, path)
+    return paths
 
 
-def _has_keypoints(items: list[dict], n: int) -> bool:
-    return bool(items) and all(len(r.get("keypoints") or []) in (n, 3 * n) for r in items)
-
-
-def _ground_truth(cfg: DictConfig) -> dict:
-    from synloc_exp.data import annotation_path, load_annotations
-
-    path = cfg.task.gt
-    if path is None:
-        from synloc_exp.data.sources import data_root
-
-        path = annotation_path(data_root(cfg, [cfg.task.split]), cfg.task.split)
-    log.info("ground truth: %s", path)
-    return load_annotations(path)
+def _threshold(task: DictConfig) -> tuple[float | None, str]:
+    if task.score_threshold is not None:
+        return float(task.score_threshold), "given"
+    if task.val_metrics is not None:
+        return val_score_threshold(str(task.val_metrics)), "val_metrics"
+    return None, "val" if task.val_predictions is not None else "best_f1"
 
 
 def run(cfg: DictConfig, tracker) -> dict[str, float]:
     task = cfg.task
     if task.predictions is None:
         raise ValueError("task=evaluate needs task.predictions=<results json>")
-    gt = _ground_truth(cfg)
-    results, source = load_results(str(task.predictions))
+    split = task.split
+    predictions = {split: str(task.predictions)}
+    if task.val_predictions is not None and split != task.threshold_split:
+        predictions = {task.threshold_split: str(task.val_predictions), **predictions}
+    threshold, threshold_from = _threshold(task)
+    tracker.set_tags({"threshold_from": threshold_from})
     kp = task.position_from_keypoint_index
-    threshold = task.score_threshold
-    if threshold is None and task.val_metrics is not None:
-        threshold = val_score_threshold(str(task.val_metrics))
-    tracker.set_tags(
-        {
-            "threshold_from": "given"
-            if task.score_threshold is not None
-            else "val"
-            if task.val_metrics is not None
-            else "best_f1"
-        }
+    ground_truth = _ground_truth(cfg, list(predictions))
+    result = evaluate(
+        ground_truth,
+        predictions,
+        threshold=threshold,
+        threshold_split=task.threshold_split if task.val_predictions is not None else split,
+        taus=tuple(float(t) for t in task.taus),
+        position_from_keypoint_index=kp,
+        boxes=task.boxes,
+        box_area_reference_width=task.box_area_reference_width,
+        bbox_surrogate=task.bbox_surrogate,
+        consistency=task.geometric_consistency,
+        consistency_bin_width=float(task.consistency_bin_width),
+        near_field=tuple(task.near_field),
     )
-    out_dir = Path(cfg.paths.output_dir)
-    metrics: dict[str, float] = {}
-    rows: dict[str, dict] = {}
-    for tau in task.taus:
-        stats = evaluate_locsim(gt, results, tau=float(tau), score_threshold=threshold, position_from_keypoint_index=kp)
-        threshold = stats["score_threshold"] if threshold is None else threshold
-        rows[f"LocSim tau={tau:g}"] = stats
-        metrics.update({f"locsim_tau{tau:g}/{k}": float(v) for k, v in stats.items() if k in LOCSIM_KEYS})
-    has_boxes = bool(results) and all(len(r.get("bbox") or []) == 4 for r in results)
-    if _enabled(task.bbox_surrogate, has_boxes, "bbox_surrogate"):
-        for tau in task.taus:
-            stats = evaluate_bbox_surrogate(gt, results, tau=float(tau), score_threshold=threshold)
-            rows[f"bbox surrogate tau={tau:g}"] = stats
-            metrics.update({f"bbox_surrogate_tau{tau:g}/{k}": float(v) for k, v in stats.items()})
-    if _enabled(task.boxes, has_boxes, "boxes"):
-        metrics.update({f"box/{k}": v for k, v in evaluate_boxes(gt, results).items()})
-    has_3d = bool(gt["annotations"]) and all("keypoints_3d" in a for a in gt["annotations"])
-    if _enabled(task.geometric_consistency, has_3d and _has_keypoints(results, 2), "geometric_consistency"):
-        consistency = geometric_consistency(
-            gt,
-            results,
-            tau=1.0,
-            position_from_keypoint_index=kp,
-            bin_width=float(task.consistency_bin_width),
-            near_field=tuple(task.near_field),
-        )
-        metrics.update({f"consistency/{k}": v for k, v in consistency.metrics.items()})
-        tracker.log_figure(plot_geometric_consistency(consistency), "geometric_consistency.png")
+    for name, consistency in result.consistency.items():
+        tracker.log_figure(plot_geometric_consistency(consistency), f"geometric_consistency_{name}.png")
         tracker.log_dict(
             {
                 "bin_centres": consistency.bin_centres.tolist(),
@@ -109,22 +84,29 @@ def run(cfg: DictConfig, tracker) -> dict[str, float]:
                 "predicted_median": consistency.predicted_median.tolist(),
                 "reference_median": consistency.reference_median.tolist(),
             },
-            "geometric_consistency_curves.json",
+            f"geometric_consistency_curves_{name}.json",
         )
+    results, source = load_results(str(task.predictions))
     if task.submission is not None:
         zip_path = export_submission(
-            results, task.submission, score_threshold=float(threshold), position_from_keypoint_index=kp, gt=gt
+            results,
+            task.submission,
+            score_threshold=result.threshold,
+            position_from_keypoint_index=kp,
+            gt=ground_truth[split],
         )
         tracker.log_artifact(zip_path)
         log.info("submission written to %s", zip_path)
-    metrics_path = write_json(out_dir / "metrics.json", metrics, indent=1)
+    metrics_path = write_json(Path(cfg.paths.output_dir) / "metrics.json", result.metrics, indent=1)
     tracker.log_artifact(metrics_path)
     tracker.log_params({"evaluate.predictions_file": source, "evaluate.num_predictions": len(results)})
-    table = metrics_table(rows, REPORTED_KEYS)
+    rows = {f"{s} LocSim tau={tau:g}": stats for (s, tau), stats in result.locsim.items()}
     extra = [
-        f"{name}: " + ", ".join(f"{k.split('/', 1)[1]} {v:.4f}" for k, v in metrics.items() if k.startswith(prefix))
-        for name, prefix in (("box AP", "box/"), ("geometric consistency", "consistency/"))
-        if any(k.startswith(prefix) for k in metrics)
+        f"{s} {name}: "
+        + ", ".join(f"{k.split('/', 1)[1]} {v:.4f}" for k, v in result.metrics.items() if k.startswith(p))
+        for s in predictions
+        for name, p in (("box AP", f"{s}/box_"), ("geometric consistency", f"{s}/gc_"))
+        if any(k.startswith(p) for k in result.metrics)
     ]
-    print("\n".join([f"evaluation of {source}", table, *extra]))
-    return metrics
+    print("\n".join([f"evaluation of {source}", metrics_table(rows, REPORTED_KEYS), *extra]))
+    return result.metrics

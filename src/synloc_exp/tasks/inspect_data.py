@@ -102,7 +102,7 @@ def run(cfg: DictConfig, tracker) -> dict[str, float]:
     metrics = summarize(stats, split)
     tracker.log_figure(statistics_figure(stats, f"{cfg.data.name} / {split}"), f"inspect_{split}.png")
     try:
-        from synloc_exp.visualize import montage
+        from synloc_exp.reporting.visualize import montage
     except ImportError:
         montage = None
     if montage is not None and len(dataset):

@@ -11,9 +11,11 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from synloc_exp.data.sources import data_root, open_split, split_fingerprint
-from synloc_exp.experiment import build_localizer, model_stages, needs_detector, needs_pose, required_splits
 from synloc_exp.io import write_json
-from synloc_exp.stages import StageCache
+from synloc_exp.orchestration.experiment import model_stages
+from synloc_exp.orchestration.models import build_localizer
+from synloc_exp.orchestration.specs import needs_detector, needs_pose, required_splits
+from synloc_exp.orchestration.stages import StageCache
 
 
 def checkpoints(cfg: DictConfig, tracker) -> tuple[Path | None, Path | None]:

@@ -7,19 +7,19 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from synloc_exp.pose.train import evaluate_pose, train_pose
+from synloc_exp.orchestration.models import evaluate_model, train_model
 
 log = logging.getLogger(__name__)
 
 
 def run(cfg: DictConfig, tracker) -> dict[str, float]:
     out_dir = Path(cfg.task.get("out_dir") or cfg.paths.output_dir)
-    checkpoint = train_pose(cfg, out_dir, tracker)
+    checkpoint = train_model(cfg, "pose", out_dir, tracker)
     log.info("pose checkpoint: %s", checkpoint)
     tracker.set_tags({"pose_checkpoint": str(checkpoint)})
     metrics: dict[str, float] = {}
     for split in cfg.task.evaluate_splits or []:
-        metrics.update(evaluate_pose(cfg, checkpoint, split))
+        metrics.update(evaluate_model(cfg, "pose", checkpoint, split))
     for key, value in sorted(metrics.items()):
         log.info("%s = %.4g", key, value)
     return metrics

@@ -47,6 +47,23 @@ class InterruptCheckpoint(OnExceptionCheckpoint):
         return None
 
 
+def seed_all(seed: int) -> None:
+    """Seed Python, numpy and torch, and tell Lightning (data-loader workers derive their seeds from it).
+
+    Lightning's own ``seed_everything`` would import all of Lightning in tasks that never train.
+    """
+    import random
+
+    import numpy as np
+    import torch
+
+    os.environ["PL_GLOBAL_SEED"] = str(seed)
+    os.environ["PL_SEED_WORKERS"] = "1"
+    random.seed(seed)
+    np.random.seed(seed % 2**32)  # noqa: NPY002 - seeds the legacy global state third-party code uses
+    torch.manual_seed(seed)
+
+
 @contextlib.contextmanager
 def torch_threads(num_threads: int | None) -> Iterator[None]:
     """Run the block with ``num_threads`` intra-op threads (None: leave torch's setting).

@@ -250,10 +250,6 @@ def make_arena(seed: int, index: int) -> Arena:
     return arena
 
 
-def make_arenas(seed: int, num_arenas: int = NUM_ARENAS) -> list[Arena]:
-    return [make_arena(seed, index) for index in range(num_arenas)]
-
-
 def check_arena_splits(arena_splits: dict[str, list[int]], num_arenas: int) -> None:
     """The splits' arenas must be valid indices, non-empty and pairwise disjoint (held out, as in SynLoc)."""
     owner: dict[int, str] = {}

@@ -28,7 +28,8 @@ from filelock import FileLock
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from synloc_exp.data.arenas import (
+from synloc_exp.data.format import CATEGORIES, annotation_path, image_dir, write_annotations
+from synloc_exp.data.synthetic.arenas import (
     GOAL_DEPTH,
     GOAL_HALF_WIDTH,
     GOAL_HEIGHT,
@@ -39,8 +40,7 @@ from synloc_exp.data.arenas import (
     make_arena,
     seed_sequence,
 )
-from synloc_exp.data.format import CATEGORIES, annotation_path, image_dir, write_annotations
-from synloc_exp.data.render import (
+from synloc_exp.data.synthetic.render import (
     CAPSULE_A,
     CAPSULE_B,
     CAPSULE_PART,
@@ -494,12 +494,6 @@ def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
     if not ok:
         raise RuntimeError(f"JPEG encoding failed for a {image.shape} frame")
     return encoded.tobytes()
-
-
-def default_camera(seed: int = 0, index: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(camera_matrix (3, 4), dist_poly, undist_poly) of a synthetic arena, for code that needs any real camera."""
-    arena = make_arena(seed, index)
-    return arena.camera_matrix, arena.dist_poly, arena.undist_poly
 
 
 _WORKER: dict[str, Any] = {}

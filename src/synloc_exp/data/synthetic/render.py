@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from synloc_exp.data.arenas import CROWD_COLOURS, LINE_WIDTH, SKIN_TONES, Arena, pitch_lines, texture_hash
+from synloc_exp.data.synthetic.arenas import CROWD_COLOURS, LINE_WIDTH, SKIN_TONES, Arena, pitch_lines, texture_hash
 from synloc_exp.geometry import camera_handedness, project_to_image
 
 SUBPIXEL_BITS = 4  # cv2 fixed-point vertices: 1/16 pixel

@@ -38,7 +38,7 @@ import torch
 from filelock import FileLock
 from torch.utils.data import DataLoader, Dataset
 
-from synloc_exp.detector.inference import PAD_VALUE, resize_to_fit
+from synloc_exp.boxes import PAD_VALUE, resize_to_fit, xywh_to_xyxy
 from synloc_exp.io import config_hash, read_json, write_json
 
 log = logging.getLogger(__name__)
@@ -46,12 +46,6 @@ log = logging.getLogger(__name__)
 DOMAINS = ("full", "sahi_crops")
 CACHE_VERSION = 1
 INDEX_FILE = "index.json"
-
-
-def xywh_to_xyxy(boxes: np.ndarray) -> np.ndarray:
-    """(N, 4) [x, y, w, h] -> (N, 4) [x1, y1, x2, y2]."""
-    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-    return np.concatenate([boxes[:, :2], boxes[:, :2] + boxes[:, 2:]], axis=1)
 
 
 def clip_to_window(

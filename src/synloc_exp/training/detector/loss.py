@@ -12,8 +12,8 @@ import torch
 import torch.nn.functional as F
 from torchvision.ops import complete_box_iou_loss, distance_box_iou_loss, generalized_box_iou_loss
 
-from synloc_exp.detector.assigner import Assignment, TaskAlignedAssigner
-from synloc_exp.detector.net import DetectorOutput
+from synloc_exp.models.detector import DetectorOutput
+from synloc_exp.training.detector.assigner import Assignment, TaskAlignedAssigner
 
 BOX_LOSSES = {
     "giou": generalized_box_iou_loss,

@@ -2,48 +2,22 @@
 
 from __future__ import annotations
 
-import copy
 import logging
-import math
 from collections.abc import Callable, Iterable
 from typing import Any
 
 import lightning as L
 import torch
-from torch import nn
 
-from synloc_exp.detector.data import coco_ground_truth
-from synloc_exp.detector.inference import postprocess
-from synloc_exp.detector.loss import DetectionLoss
-from synloc_exp.detector.net import YOLODetector
+from synloc_exp.boxes import postprocess
 from synloc_exp.evaluation import evaluate_boxes
+from synloc_exp.models.detector import YOLODetector
+from synloc_exp.training.detector.data import coco_ground_truth
+from synloc_exp.training.detector.loss import DetectionLoss
+from synloc_exp.training.ema import ExpMomentumEMA
+from synloc_exp.training.optim import parameter_groups
 
 log = logging.getLogger(__name__)
-
-
-def warmup_cosine(
-    optimizer: torch.optim.Optimizer, total_steps: int, warmup_steps: int = 100, min_lr_ratio: float = 0.05
-) -> torch.optim.lr_scheduler.LambdaLR:
-    """Linear warm-up from 0 over ``warmup_steps``, then cosine down to ``min_lr_ratio`` at ``total_steps``."""
-    total_steps = max(int(total_steps), 1)
-    warmup_steps = min(int(warmup_steps), total_steps - 1)
-
-    def factor(step: int) -> float:
-        if step < warmup_steps:
-            return (step + 1) / (warmup_steps + 1)
-        progress = min((step - warmup_steps) / max(total_steps - warmup_steps, 1), 1.0)
-        return min_lr_ratio + (1 - min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
-
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
-
-
-def _param_groups(net: nn.Module) -> list[dict[str, Any]]:
-    """Weight decay on conv/linear weights only, not on norms and biases (the RTMDet/YOLO practice)."""
-    decay, no_decay = [], []
-    for param in net.parameters():
-        if param.requires_grad:
-            (decay if param.ndim > 1 else no_decay).append(param)
-    return [{"params": decay}, {"params": no_decay, "weight_decay": 0.0}]
 
 
 class DetectorModule(L.LightningModule):
@@ -59,7 +33,7 @@ class DetectorModule(L.LightningModule):
             momentum ``(1 - m) * exp(-(1 + step) / gamma) + m``, so early steps nearly copy the weights;
             ``ema_momentum=None`` disables it. Validation, test, predict and ``load_detector`` use the EMA.
 
-    Batches are ``synloc_exp.detector.data.collate`` dicts. Validation and test log the loss and the twelve
+    Batches are ``synloc_exp.training.detector.data.collate`` dicts. Validation and test log the loss and the twelve
     COCO box statistics (``val/AP50`` ...) in each sample's own pixel frame (the crop for ``sahi_crops``, the
     frame for ``full``). ``predict_step`` returns per sample ``{"image_id", "boxes" (N, 4) xyxy in the
     sample's pixels, "scores" (N,)}``.
@@ -85,12 +59,7 @@ class DetectorModule(L.LightningModule):
         self.score_threshold = float(score_threshold)
         self.nms_iou_threshold = float(nms_iou_threshold)
         self.max_detections = int(max_detections)
-        self.ema_momentum = ema_momentum
-        self.ema_gamma = float(ema_gamma)
-        self.ema_net: YOLODetector | None = None
-        if ema_momentum is not None:
-            self.ema_net = copy.deepcopy(net).requires_grad_(False)
-        self.register_buffer("ema_steps", torch.zeros((), dtype=torch.int64))
+        self.ema = ExpMomentumEMA(net, ema_momentum, ema_gamma) if ema_momentum is not None else None
         self._eval_images: list[dict[str, Any]] = []
         self._eval_detections: list[dict[str, Any]] = []
         log.info("YOLODetector: %.2fM parameters", net.num_parameters() / 1e6)
@@ -98,7 +67,7 @@ class DetectorModule(L.LightningModule):
     @property
     def inference_net(self) -> YOLODetector:
         """The weights evaluated and exported: the EMA when enabled."""
-        return self.ema_net if self.ema_net is not None else self.net
+        return self.ema.average if self.ema is not None else self.net
 
     def forward(self, images: torch.Tensor):
         return self.inference_net(images)
@@ -123,21 +92,9 @@ class DetectorModule(L.LightningModule):
         self.log("train/lr", self.optimizers().param_groups[0]["lr"], on_step=True, on_epoch=False, batch_size=size)
         return losses["loss"]
 
-    @torch.no_grad()
     def on_train_batch_end(self, outputs, batch, batch_idx: int) -> None:
-        if self.ema_net is None:
-            return
-        m = (1 - self.ema_momentum) * math.exp(-float(1 + self.ema_steps.item()) / self.ema_gamma)
-        m += self.ema_momentum
-        # parameters()/buffers() list each tensor once: the head's shared convs must be averaged once.
-        for ema, src in zip(self.ema_net.parameters(), self.net.parameters(), strict=True):
-            ema.lerp_(src, m)
-        for ema, src in zip(self.ema_net.buffers(), self.net.buffers(), strict=True):
-            if ema.dtype.is_floating_point:
-                ema.lerp_(src, m)
-            else:
-                ema.copy_(src)
-        self.ema_steps += 1
+        if self.ema is not None:
+            self.ema.update(self.net)
 
     def _detect(self, output, meta: list[dict[str, Any]]) -> list[dict[str, Any]]:
         dets = postprocess(
@@ -210,7 +167,7 @@ class DetectorModule(L.LightningModule):
         return self._detect(self.inference_net(batch["images"]), batch["meta"])
 
     def configure_optimizers(self):
-        optimizer = self.optimizer_factory(_param_groups(self.net))
+        optimizer = self.optimizer_factory(parameter_groups(self.net))
         if self.scheduler_factory is None:
             return optimizer
         scheduler = self.scheduler_factory(optimizer, total_steps=int(self.trainer.estimated_stepping_batches))

@@ -1,9 +1,6 @@
-"""Top-down person crops for the pose model: geometry, the on-disk crop cache, augmentation, datasets.
+"""Top-down person crops for the pose model: the on-disk crop cache, augmentation, datasets.
 
-Crop geometry follows mmpose's top-down pipeline: a ground-truth box ``[x, y, w, h]`` becomes a centre and a
-``scale`` (w, h) padded by 1.25 and stretched to the input aspect; an affine warp maps the centre to
-``(W / 2, H / 2)`` and the scaled box onto the ``W x H`` input. All geometry is in frame pixels and composed
-as 2x3 matrices, so the cache, the augmentation and decoding share one convention.
+The crop geometry (mmpose's top-down centre/scale and 2x3 affines) is :mod:`synloc_exp.boxes`'.
 
 The cache cuts every person once from its frame, with a margin around the padded box for the scale,
 shift and rotation augmentations, at a fixed size, and stores the crops as JPEG bytes in one file beside an
@@ -30,6 +27,7 @@ import torch
 from filelock import FileLock
 from torch.utils.data import Dataset
 
+from synloc_exp.boxes import apply_affine, box_to_center_scale, compose_affine, invert_affine, warp_matrices
 from synloc_exp.io import config_hash, read_json, write_json
 
 log = logging.getLogger(__name__)
@@ -38,74 +36,6 @@ CACHE_VERSION = 1
 NUM_KEYPOINTS = 2
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Geometry (vectorized numpy, float64)
-# ----------------------------------------------------------------------------------------------------------
-def box_to_center_scale(boxes_xywh: np.ndarray, aspect: float, padding: float = 1.25) -> tuple[np.ndarray, ...]:
-    """(N, 4) boxes ``[x, y, w, h]`` -> centre (N, 2), scale (N, 2) padded and widened/heightened to
-    ``scale_w / scale_h == aspect`` (mmpose's ``bbox_xyxy2cs`` + ``fix_aspect_ratio``)."""
-    boxes = np.asarray(boxes_xywh, dtype=np.float64).reshape(-1, 4)
-    center = boxes[:, :2] + boxes[:, 2:] * 0.5
-    scale = boxes[:, 2:] * padding
-    w, h = scale[:, 0], scale[:, 1]
-    wide = w > h * aspect
-    scale = np.stack([np.where(wide, w, h * aspect), np.where(wide, w / aspect, h)], axis=1)
-    # A degenerate box still gets a crop (a pixel-sized one), so every annotation has a crop.
-    return center, np.maximum(scale, [aspect, 1.0])
-
-
-def warp_matrices(
-    center: np.ndarray,
-    scale: np.ndarray,
-    output_size: Sequence[int],
-    rotation_deg: np.ndarray | None = None,
-    flip: np.ndarray | None = None,
-) -> np.ndarray:
-    """(N, 2) centres and (N, 2) scales (frame px) -> (N, 2, 3) affine matrices frame -> output pixels.
-
-    The centre goes to ``(W / 2, H / 2)``, ``scale`` spans the output, the content is rotated by
-    ``rotation_deg`` (counter-clockwise in the image) and, where ``flip``, mirrored as ``x -> W - 1 - x``
-    (the same mapping as flipping the output array).
-    """
-    center = np.asarray(center, dtype=np.float64).reshape(-1, 2)
-    scale = np.asarray(scale, dtype=np.float64).reshape(-1, 2)
-    n = len(center)
-    out_w, out_h = float(output_size[0]), float(output_size[1])
-    theta = np.deg2rad(np.zeros(n) if rotation_deg is None else np.asarray(rotation_deg, dtype=np.float64))
-    sx, sy = out_w / scale[:, 0], out_h / scale[:, 1]
-    cos, sin = np.cos(theta), np.sin(theta)
-    m = np.zeros((n, 2, 3))
-    # out = R(theta) @ diag(sx, sy) @ (p - c) + (W/2, H/2); image y points down, so "counter-clockwise on
-    # screen" is the matrix [[cos, sin], [-sin, cos]].
-    m[:, 0, 0], m[:, 0, 1] = cos * sx, sin * sy
-    m[:, 1, 0], m[:, 1, 1] = -sin * sx, cos * sy
-    m[:, :, 2] = np.array([out_w / 2, out_h / 2]) - np.einsum("nij,nj->ni", m[:, :, :2], center)
-    if flip is not None:
-        f = np.asarray(flip, dtype=bool)
-        m[f, 0, :] *= -1
-        m[f, 0, 2] += out_w - 1
-    return m
-
-
-def invert_affine(m: np.ndarray) -> np.ndarray:
-    """(..., 2, 3) -> (..., 2, 3) inverse affine maps."""
-    a = np.linalg.inv(m[..., :2])
-    return np.concatenate([a, -np.einsum("...ij,...j->...i", a, m[..., 2])[..., None]], axis=-1)
-
-
-def compose_affine(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
-    """(..., 2, 3) x (..., 2, 3) -> the map ``outer(inner(p))``."""
-    a = outer[..., :2] @ inner[..., :2]
-    t = np.einsum("...ij,...j->...i", outer[..., :2], inner[..., 2]) + outer[..., 2]
-    return np.concatenate([a, t[..., None]], axis=-1)
-
-
-def apply_affine(m: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(N, 2, 3) maps applied to (N, K, 2) points -> (N, K, 2)."""
-    return np.einsum("nij,nkj->nki", m[..., :2], points) + m[:, None, :, 2]
-
-
-# ----------------------------------------------------------------------------------------------------------
 # The crop cache
 # ----------------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)

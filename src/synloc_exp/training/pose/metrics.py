@@ -36,7 +36,7 @@ def ground_positions(cache, indices: np.ndarray, ground_uv: np.ndarray) -> tuple
 def pose_metrics(
     cache, indices: np.ndarray, keypoints: np.ndarray, scores: np.ndarray, with_locsim: bool = True
 ) -> dict[str, float]:
-    """Metrics of predictions on the crops ``indices`` (N,) of a :class:`~synloc_exp.pose.data.CropCache`.
+    """Metrics of predictions on the crops ``indices`` (N,) of a :class:`~synloc_exp.training.pose.data.CropCache`.
 
     ``keypoints`` (N, K, 2) frame pixels, ``scores`` (N, K). Returns pixel errors of each keypoint
     (``px_err_<name>_median`` / ``_mean``), the world error of the ray-cast ground keypoint in metres
@@ -69,7 +69,7 @@ def pose_metrics(
 def locsim_metrics(cache, indices: np.ndarray, keypoints: np.ndarray, scores: np.ndarray) -> dict[str, float]:
     """mAP-LocSim at tau 1 and 5 of ground-truth boxes + predicted keypoints (devkit keypoint mode)."""
     try:
-        from synloc_exp.evaluation.locsim import evaluate_locsim
+        from synloc_exp.evaluation.evaluate import evaluate_locsim
     except ImportError:
         log.warning("synloc_exp.evaluation is not available: mAP-LocSim skipped")
         return {}

@@ -8,8 +8,6 @@ clipping is the Trainer's ``gradient_clip_val``). Validation and test run the EM
 
 from __future__ import annotations
 
-import copy
-import math
 import time
 from collections.abc import Callable, Sequence
 
@@ -19,52 +17,9 @@ import torch
 from torch import nn
 
 from synloc_exp.models.simcc import KLDiscretLoss, SimCCCodec, flip_average
-from synloc_exp.pose.metrics import pose_metrics
-
-
-def warmup_cosine(
-    optimizer: torch.optim.Optimizer,
-    total_steps: int,
-    warmup_steps: int = 0,
-    warmup_start_factor: float = 1e-3,
-    min_lr: float = 5e-6,
-    cosine_start: float = 0.0,
-) -> torch.optim.lr_scheduler.LambdaLR:
-    """Per-step schedule: linear warm-up from ``warmup_start_factor * lr``, flat, then cosine to ``min_lr``.
-
-    The cosine runs from ``cosine_start * total_steps`` (0: the paper's whole-run cosine; 0.5: mmpose's
-    second-half cosine) to ``total_steps``.
-    """
-    start = max(int(cosine_start * total_steps), warmup_steps)
-
-    def factor_fn(base_lr: float) -> Callable[[int], float]:
-        floor = min(min_lr / base_lr, 1.0) if base_lr > 0 else 0.0
-
-        def factor(step: int) -> float:
-            warm = 1.0
-            if step < warmup_steps:
-                warm = warmup_start_factor + (1 - warmup_start_factor) * step / warmup_steps
-            if step <= start:
-                return warm
-            t = min((step - start) / max(total_steps - start, 1), 1.0)
-            return warm * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * t)))
-
-        return factor
-
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, [factor_fn(g["lr"]) for g in optimizer.param_groups])
-
-
-def parameter_groups(net: nn.Module, weight_decay: float, no_decay_norm_bias: bool = True) -> list[dict]:
-    """AdamW groups: conv/linear weights decay; norms, biases and scalars/vectors (ndim <= 1) do not."""
-    decay, no_decay = [], []
-    for param in net.parameters():
-        if not param.requires_grad:
-            continue
-        (no_decay if no_decay_norm_bias and param.ndim <= 1 else decay).append(param)
-    groups = [{"params": decay, "weight_decay": weight_decay}]
-    if no_decay:
-        groups.append({"params": no_decay, "weight_decay": 0.0})
-    return groups
+from synloc_exp.training.ema import ExpMomentumEMA
+from synloc_exp.training.optim import parameter_groups
+from synloc_exp.training.pose.metrics import pose_metrics
 
 
 class PoseModule(L.LightningModule):
@@ -111,15 +66,9 @@ class PoseModule(L.LightningModule):
         self.codec = SimCCCodec(net.input_size, sigma, net.simcc_split_ratio, decode, decode_beta)
         self.loss_fn = KLDiscretLoss(beta=loss_beta, label_softmax=label_softmax)
         self.no_decay_norm_bias = no_decay_norm_bias
-        self.ema_momentum = ema_momentum
-        self.ema_gamma = ema_gamma
         self.flip_test = flip_test
         self.flip_indices = list(flip_indices)
-        self.ema_net = None
-        if ema_momentum is not None:
-            self.ema_net = copy.deepcopy(net)
-            self.ema_net.requires_grad_(False)
-        self.register_buffer("ema_steps", torch.zeros((), dtype=torch.int64))
+        self.ema = ExpMomentumEMA(net, ema_momentum, ema_gamma) if ema_momentum is not None else None
         self._outputs: list[dict[str, np.ndarray]] = []
         # Per-epoch throughput; no start time when resuming from a checkpoint saved at an epoch's end.
         self._epoch_start: float | None = None
@@ -128,7 +77,7 @@ class PoseModule(L.LightningModule):
     @property
     def inference_net(self) -> nn.Module:
         """The weights used for evaluation and inference: the EMA when enabled."""
-        return self.ema_net if self.ema_net is not None else self.net
+        return self.ema.average if self.ema is not None else self.net
 
     # ---- training -----------------------------------------------------------------------------------------
     def loss(self, logits: tuple[torch.Tensor, torch.Tensor], batch: dict) -> torch.Tensor:
@@ -154,23 +103,8 @@ class PoseModule(L.LightningModule):
     @torch.no_grad()
     def on_train_batch_end(self, outputs, batch, batch_idx: int) -> None:
         self._epoch_crops += len(batch["image"])
-        if self.ema_net is None:
-            return
-        m = (1 - self.ema_momentum) * math.exp(-float(1 + self.ema_steps.item()) / self.ema_gamma)
-        m += self.ema_momentum
-        floats, counters = self._ema_pairs()
-        torch._foreach_lerp_(floats[0], floats[1], m)
-        for ema, src in counters:
-            ema.copy_(src)
-        self.ema_steps += 1
-
-    def _ema_pairs(self):
-        """(EMA, source) tensors: floating ones (lerped, BN statistics included) and integer counters."""
-        ema, src = self.ema_net.state_dict(), self.net.state_dict()
-        floats = [k for k in ema if ema[k].dtype.is_floating_point]
-        return ([ema[k] for k in floats], [src[k] for k in floats]), [
-            (ema[k], src[k]) for k in ema if not ema[k].dtype.is_floating_point
-        ]
+        if self.ema is not None:
+            self.ema.update(self.net)
 
     def configure_optimizers(self):
         optimizer = self.optimizer_factory(parameter_groups(self.net, self._weight_decay(), self.no_decay_norm_bias))

@@ -1,0 +1,2 @@
+"""The detector's training: ``DetectorModule`` (loss, EMA, box-AP validation), the window data module
+(full frames or SAHI crops, cached), the task-aligned assigner and the detection loss."""
