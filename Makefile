@@ -28,9 +28,10 @@ test: $(STAMP) ## run the default test suite (installs first if needed)
 test-slow: $(STAMP) ## run the slow tests (end-to-end CLI runs, longer trainings)
 	$(PY) -m pytest -m slow
 
-lint: $(STAMP) ## ruff lint and format check
+lint: $(STAMP) ## ruff lint and format check, and the layer contract (import-linter)
 	$(VENV)/bin/ruff check src tests benchmarks tools
 	$(VENV)/bin/ruff format --check src tests benchmarks tools
+	$(VENV)/bin/lint-imports
 
 format: $(STAMP) ## apply ruff's fixes and formatting
 	$(VENV)/bin/ruff check --fix src tests benchmarks tools

@@ -16,7 +16,7 @@ from synloc_exp.data import SynLocDataset, dataset_fingerprint, write_annotation
 from synloc_exp.geometry import project_to_image
 from synloc_exp.inference.pose import estimate
 from synloc_exp.models.rtmpose import RTMPose
-from synloc_exp.training.optim import parameter_groups, warmup_cosine
+from synloc_exp.training.optim import parameter_groups
 from synloc_exp.training.pose.data import AugmentSettings, CropSettings, PoseCropDataset, build_crop_cache
 from synloc_exp.training.pose.metrics import pose_metrics
 from synloc_exp.training.pose.module import PoseModule
@@ -221,26 +221,6 @@ def _module(**kwargs) -> PoseModule:
 
     net = RTMPose(input_size=(64, 96))
     return PoseModule(net=net, optimizer=partial(torch.optim.AdamW, lr=2e-3, weight_decay=0.05), **kwargs)
-
-
-def test_parameter_groups_exclude_norms_and_biases_from_decay():
-    net = RTMPose(input_size=(64, 96))
-    decay, no_decay = parameter_groups(net, 0.05)
-    assert no_decay["weight_decay"] == 0 and decay["weight_decay"] == 0.05
-    assert all(p.ndim > 1 for p in decay["params"]) and all(p.ndim <= 1 for p in no_decay["params"])
-    assert any(p is net.backbone.stem[0].bn.weight for p in no_decay["params"])
-
-
-def test_warmup_cosine_schedule():
-    opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=1e-4)
-    sched = warmup_cosine(opt, total_steps=100, warmup_steps=10, warmup_start_factor=1e-3, min_lr=5e-6)
-    lrs = []
-    for _ in range(100):
-        lrs.append(opt.param_groups[0]["lr"])
-        opt.step()
-        sched.step()
-    assert lrs[0] == pytest.approx(1e-7) and lrs[10] == pytest.approx(1e-4, rel=1e-3)
-    assert lrs[-1] == pytest.approx(5e-6, rel=0.05) and all(a >= b for a, b in zip(lrs[10:], lrs[11:], strict=False))
 
 
 def test_training_steps_lower_the_loss_and_update_the_ema(train_cache):

@@ -1,5 +1,7 @@
 """The SynLoc camera model: world <-> pixels, and ray casting of image points onto the pitch.
 
+A base-layer module: pure functions on arrays, importing no other module of the package.
+
 Conventions follow the SynLoc devkit (``sskit``):
 
 - pixels (u, v) are normalized as ``n = ((u, v) - ((w - 1) / 2, (h - 1) / 2)) / w``, dividing both axes by

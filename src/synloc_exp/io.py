@@ -1,5 +1,7 @@
 """Atomic writes, json helpers, content fingerprints and config hashes.
 
+A base-layer module: it imports no other module of the package.
+
 Every file the project produces goes through ``atomic_write``/``atomic_path``: the data is written to a
 temporary file next to the target, flushed to disk, then renamed over it. A run killed half way leaves
 either the previous file or nothing, never a truncated file that a rerun would trust.

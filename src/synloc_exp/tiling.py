@@ -1,5 +1,7 @@
 """Detection-time tiling: the SAHI grid, Boundary-Aware Adaptive Tiling (BAAT) and merging across windows.
 
+A base-layer module: pure functions on arrays, importing no other module of the package.
+
 Boxes are ``[x1, y1, x2, y2]`` in pixels throughout. Windows are integer pixel rectangles of the frame;
 a window ``[x1, y1, x2, y2]`` covers columns ``x1 .. x2 - 1`` and rows ``y1 .. y2 - 1``.
 

@@ -1,4 +1,8 @@
-"""The SynLoc data format (real, converted and synthetic) and the frame dataset."""
+"""Data: the SynLoc format (validation, reading, writing), the frame dataset, where a configured split lives
+(``sources``), raw-scene conversion (``convert``) and the embedded synthetic benchmark (``synthetic``).
+
+May import :mod:`synloc_exp.geometry` and :mod:`synloc_exp.io` only.
+"""
 
 from synloc_exp.data.dataset import (
     SynLocDataset,

@@ -8,6 +8,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from synloc_exp.data.dataset import SynLocDataset, check_layout, dataset_fingerprint
 from synloc_exp.data.format import annotation_path, image_size
+from synloc_exp.data.synthetic import ensure_dataset
 from synloc_exp.io import read_json
 
 
@@ -18,8 +19,6 @@ def data_root(cfg: DictConfig, splits=None) -> Path:
     """
     data = cfg.data
     if data.name == "synthetic":
-        from synloc_exp.data.synthetic import ensure_dataset
-
         return Path(
             ensure_dataset(
                 OmegaConf.to_container(data, resolve=True), cfg.paths.data_dir, splits=list(splits or data.splits)

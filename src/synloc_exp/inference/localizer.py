@@ -21,6 +21,8 @@ from tqdm import tqdm
 
 from synloc_exp.boxes import xywh_to_xyxy
 from synloc_exp.geometry import ray_cast_to_ground
+from synloc_exp.inference.detector import detect
+from synloc_exp.inference.pose import estimate
 from synloc_exp.tiling import baat_windows, merge_detections, sahi_grid, shift_boxes
 
 log = logging.getLogger(__name__)
@@ -189,7 +191,6 @@ class Localizer:
 
     # -- detection ---------------------------------------------------------------------------------
     def _detect(self, images: list[np.ndarray], score_threshold: float) -> list[tuple[np.ndarray, np.ndarray]]:
-        from synloc_exp.inference.detector import detect
 
         return detect(
             self.detector,
@@ -282,7 +283,6 @@ class Localizer:
                 centre = np.stack([(b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2], axis=1)
                 out.append((np.stack([centre, bottom], axis=1), np.ones((len(b), 2))))
             return out
-        from synloc_exp.inference.pose import estimate
 
         if self.pose is None:
             raise ValueError("pipeline.position='keypoint' needs a pose model")

@@ -1,4 +1,8 @@
-"""Network building blocks shared by the detector and the pose model (plain PyTorch, no Hydra)."""
+"""Networks, plain PyTorch (no Hydra, no Lightning): the CSPNeXt backbone, the RTMPose head (RTMCC, SimCC
+codec and loss), the detector network, and the loader of mmpose checkpoints.
+
+May import :mod:`synloc_exp.io` only.
+"""
 
 from synloc_exp.models.cspnext import PRESETS as CSPNEXT_PRESETS
 from synloc_exp.models.cspnext import CSPNeXt

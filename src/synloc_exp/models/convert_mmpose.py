@@ -29,6 +29,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from synloc_exp.io import atomic_path
+from synloc_exp.models.rtmpose import RTMPose
+
 log = logging.getLogger(__name__)
 
 COCO17_KEYPOINTS = (
@@ -215,8 +218,6 @@ def load_mmpose_weights(
 
 def main(argv: Sequence[str] | None = None) -> None:
     """``python -m synloc_exp.models.convert_mmpose IN.pth OUT.pt --preset x --input-size 288 384``."""
-    from synloc_exp.io import atomic_path
-    from synloc_exp.models.rtmpose import RTMPose
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint", type=Path)

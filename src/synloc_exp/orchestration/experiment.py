@@ -83,7 +83,9 @@ def localize_stage(
 
 
 def evaluate_experiment(cfg: DictConfig, root: Path, predictions: Mapping[str, Path]) -> Evaluation:
-    """Every split's metrics at the threshold chosen on ``task.threshold_split`` (best F1 at tau 1)."""
+    """Every split's metrics at the threshold chosen on ``task.threshold_split`` (best F1 at tau 1): LocSim at
+    tau 1 and 5, the box-bottom surrogate's, box AP where a detector ran, the geometric consistency on
+    ``task.consistency_splits`` where the pose model placed the athletes."""
     task = cfg.task
     return evaluate(
         {split: annotation_path(root, split) for split in predictions},
@@ -92,6 +94,7 @@ def evaluate_experiment(cfg: DictConfig, root: Path, predictions: Mapping[str, P
         taus=(1.0, 5.0),
         boxes=needs_detector(cfg),
         box_area_reference_width=task.get("box_area_reference_width"),
+        bbox_surrogate="auto",
         consistency="auto" if needs_pose(cfg) else False,
         consistency_splits=list(task.consistency_splits),
     )

@@ -20,7 +20,9 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
 from synloc_exp.io import atomic_write, read_json
-from synloc_exp.orchestration.tracking import MlflowTracker, ensure_experiment
+from synloc_exp.orchestration.tracking import MlflowTracker, ensure_experiment, git_commit
+from synloc_exp.reporting.experiment_report import comparison_figure
+from synloc_exp.reporting.summary import render
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +66,6 @@ class SweepTracking(Callback):
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         if not self.enabled:
             return
-        from synloc_exp.orchestration.tracking import git_commit
 
         ensure_experiment(self.tracking_uri, self.experiment_name)
         parent = MlflowTracker.start(
@@ -96,7 +97,6 @@ class SweepTracking(Callback):
             parent.finish("FAILED" if self.failed else "FINISHED")
 
     def write_summary(self, config: DictConfig, final: bool) -> Path | None:
-        from synloc_exp.reporting.summary import render
 
         sweep_dir = Path(config.hydra.sweep.dir)
         swept = [k.lstrip("+~") for k in config.hydra.sweeper.params or {} if k.lstrip("+~") != "experiment"]
@@ -137,7 +137,6 @@ class SweepTracking(Callback):
     @staticmethod
     def _comparison_figure(parent: MlflowTracker, outputs: dict[str, dict]) -> None:
         """The paper's Figure 3: far-touchline detections of C, B2 and A1 side by side."""
-        from synloc_exp.reporting.experiment_report import comparison_figure
 
         figure = comparison_figure({name: outputs[name] for name in ("C", "B2", "A1") if name in outputs})
         if figure is not None:

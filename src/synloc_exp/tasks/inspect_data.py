@@ -13,6 +13,7 @@ from omegaconf import DictConfig  # noqa: E402
 
 from synloc_exp.data.sources import data_root, open_split, split_fingerprint  # noqa: E402
 from synloc_exp.geometry import camera_position  # noqa: E402
+from synloc_exp.reporting.visualize import montage  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -101,11 +102,7 @@ def run(cfg: DictConfig, tracker) -> dict[str, float]:
     stats = split_statistics(dataset)
     metrics = summarize(stats, split)
     tracker.log_figure(statistics_figure(stats, f"{cfg.data.name} / {split}"), f"inspect_{split}.png")
-    try:
-        from synloc_exp.reporting.visualize import montage
-    except ImportError:
-        montage = None
-    if montage is not None and len(dataset):
+    if len(dataset):
         tracker.log_figure(montage(dataset, n=min(4, len(dataset))), f"montage_{split}.png")
     for key, value in metrics.items():
         log.info("%s = %.4g", key, value)

@@ -39,7 +39,9 @@ from filelock import FileLock
 from torch.utils.data import DataLoader, Dataset
 
 from synloc_exp.boxes import PAD_VALUE, resize_to_fit, xywh_to_xyxy
+from synloc_exp.data import SynLocDataset, dataset_fingerprint
 from synloc_exp.io import config_hash, read_json, write_json
+from synloc_exp.tiling import sahi_grid
 
 log = logging.getLogger(__name__)
 
@@ -83,8 +85,6 @@ def frame_windows(width: int, height: int, domain: str, slice_size: int, overlap
     if domain == "full":
         return np.array([[0, 0, width, height]], dtype=np.int64)
     if domain == "sahi_crops":
-        from synloc_exp.tiling import sahi_grid
-
         return sahi_grid(int(width), int(height), int(slice_size), float(overlap))
     raise ValueError(f"detector train_domain must be one of {DOMAINS}, got {domain!r}")
 
@@ -139,7 +139,6 @@ def build_window_cache(
     file lock in a temporary sibling folder renamed into place at the end, so concurrent runs build it once
     and a killed build leaves nothing a later run would trust.
     """
-    from synloc_exp.data import SynLocDataset, dataset_fingerprint
 
     if domain not in DOMAINS:
         raise ValueError(f"detector train_domain must be one of {DOMAINS}, got {domain!r}")

@@ -28,6 +28,7 @@ from filelock import FileLock
 from torch.utils.data import Dataset
 
 from synloc_exp.boxes import apply_affine, box_to_center_scale, compose_affine, invert_affine, warp_matrices
+from synloc_exp.data import SynLocDataset, dataset_fingerprint
 from synloc_exp.io import config_hash, read_json, write_json
 
 log = logging.getLogger(__name__)
@@ -429,8 +430,6 @@ class PoseDataModule(L.LightningDataModule):
     def cache(self, stage: str) -> CropCache:
         """The crop cache of ``stage`` ("train", "val" or "test"), built on first use."""
         if stage not in self.caches:
-            from synloc_exp.data import SynLocDataset, dataset_fingerprint
-
             split = self.splits.get(stage)
             if split is None:
                 raise ValueError(f"PoseDataModule: no split configured for stage {stage!r}")

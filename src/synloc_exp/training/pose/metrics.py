@@ -7,6 +7,7 @@ import logging
 import numpy as np
 
 from synloc_exp.data.format import KEYPOINT_NAMES
+from synloc_exp.evaluation.evaluate import evaluate_locsim
 from synloc_exp.geometry import ray_cast_to_ground
 
 log = logging.getLogger(__name__)
@@ -68,11 +69,6 @@ def pose_metrics(
 
 def locsim_metrics(cache, indices: np.ndarray, keypoints: np.ndarray, scores: np.ndarray) -> dict[str, float]:
     """mAP-LocSim at tau 1 and 5 of ground-truth boxes + predicted keypoints (devkit keypoint mode)."""
-    try:
-        from synloc_exp.evaluation.evaluate import evaluate_locsim
-    except ImportError:
-        log.warning("synloc_exp.evaluation is not available: mAP-LocSim skipped")
-        return {}
     a = cache.arrays
     flat = np.concatenate([keypoints, np.ones(keypoints.shape[:2] + (1,))], axis=-1).reshape(len(indices), -1)
     results = [
