@@ -1,4 +1,4 @@
-"""Qualitative figures: far-touchline detections per strategy (the paper's Figure 3), keypoints, PR curves."""
+"""Figures: far-touchline detections per strategy (the paper's Figure 3), keypoints, PR curves, split statistics."""
 
 from __future__ import annotations
 
@@ -10,6 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
+
+from synloc_exp.data.statistics import LARGE_AREA, SMALL_AREA  # noqa: E402
 
 
 def far_region(annotations: Sequence[Mapping], width: int, height: int, frac: float = 0.33) -> tuple[int, ...]:
@@ -95,5 +97,29 @@ def pr_curve_figure(curves: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarra
     ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1.01), ylim=(0, 1.01), title="PR at LocSim 0.5 (tau = 1)")
     ax.grid(alpha=0.3)
     ax.legend()
+    fig.tight_layout()
+    return fig
+
+
+def statistics_figure(stats: dict[str, np.ndarray], title: str):
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    people = stats["people"]
+    axes[0].hist(people, bins=np.arange(people.min(initial=0), people.max(initial=0) + 2) - 0.5)
+    axes[0].set(title="people per image", xlabel="people", ylabel="images")
+    area = np.maximum(stats["area"], 1.0)
+    bins = np.logspace(0, np.log10(area.max(initial=10)) + 0.1, 40)
+    axes[1].hist(area, bins=bins, color="tab:gray")
+    for edge, label in ((SMALL_AREA, "S | M"), (LARGE_AREA, "M | L")):
+        axes[1].axvline(edge, color="tab:red", linestyle="--")
+        axes[1].text(edge, axes[1].get_ylim()[1] * 0.9, label, ha="center", color="tab:red")
+    axes[1].set(xscale="log", title="box area (COCO S/M/L)", xlabel="area (px)", ylabel="boxes")
+    axes[2].scatter(stats["distance"], stats["displacement"], s=3, alpha=0.4)
+    axes[2].set(
+        title="pelvis-to-ground displacement",
+        xlabel="distance to camera (m)",
+        ylabel="displacement (px)",
+        yscale="log" if len(stats["displacement"]) and stats["displacement"].min() > 0 else "linear",
+    )
+    fig.suptitle(title)
     fig.tight_layout()
     return fig

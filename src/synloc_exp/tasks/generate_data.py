@@ -7,9 +7,9 @@ import logging
 from omegaconf import DictConfig, OmegaConf
 
 from synloc_exp.data.dataset import SynLocDataset, dataset_fingerprint
+from synloc_exp.data.statistics import split_statistics, summarize
 from synloc_exp.data.synthetic import MANIFEST, ensure_dataset
 from synloc_exp.reporting.visualize import montage
-from synloc_exp.tasks.inspect_data import split_statistics, summarize
 
 log = logging.getLogger(__name__)
 
