@@ -91,6 +91,21 @@ def test_force_rebuilds_only_the_named_stage(tmp_path):
     assert len(calls) == 3
 
 
+def test_force_rebuilds_every_stage_of_the_name_once_each(tmp_path):
+    """``+force=detect`` in an experiment rebuilds val's, test's and challenge's detections, each once."""
+    specs = [{**SPEC, "split": split} for split in ("val", "test", "challenge")]
+    calls = []
+    for spec in specs:
+        StageCache(tmp_path).get_or_build("detect", spec, _builder(calls))
+    assert len(calls) == 3
+    forced = StageCache(tmp_path, force="detect")
+    assert not any(forced.get_or_build("detect", spec, _builder(calls)).cached for spec in specs)
+    assert len(calls) == 6
+    # Asked again in the same run (another experiment of the process), each is reused.
+    assert all(forced.get_or_build("detect", spec, _builder(calls)).cached for spec in specs)
+    assert len(calls) == 6
+
+
 def test_outputs_outside_the_stage_are_refused(tmp_path):
     outside = tmp_path / "elsewhere.bin"
     outside.write_bytes(b"x")

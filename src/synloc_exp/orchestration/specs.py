@@ -9,17 +9,32 @@ runtime settings for the localizer.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from synloc_exp.data.sources import data_root
 from synloc_exp.orchestration.stages import StageResult
+from synloc_exp.training.trainer import trainer_config
 
-# Dotted keys of the detector and pose nodes that do not change the trained weights: inference settings and
-# data-loader throughput knobs. ``epochs_by_domain`` is seen through the resolved ``epochs``.
-NOT_TRAINING = ("inference", "data.num_workers", "data.val_batch_size", "epochs_by_domain")
-# Pipeline keys that change how fast results come, not what they are.
-RUNTIME_ONLY = ("num_workers", "device", "frames_per_batch", "detector_batch_size", "pose_batch_size")
+# A stage's key is everything it reads, resolved, minus the keys listed here: settings that cannot change its
+# result (labels, devices, data-loader workers, inference batch sizes, logging). Anything else, a leaf added
+# on the command line included (`+trainer.limit_train_batches=1`), changes the key.
+NOT_RESULT = {
+    # the model node of a training stage (`detector`, `pose`): inference settings (read by detect /
+    # localize instead), throughput knobs, the preset's label; ``epochs_by_domain`` is seen through ``epochs``
+    "model": ("name", "inference", "data.num_workers", "data.val_batch_size", "epochs_by_domain"),
+    # the effective Trainer node of a training stage (top-level `trainer` with the model's overrides on top)
+    "trainer": ("accelerator", "log_every_n_steps", "enable_model_summary", "enable_progress_bar"),
+    # the `data` node: where the files are and how many processes generate them (the content is in the split
+    # fingerprints)
+    "data": ("name", "root", "images_root", "splits", "workers"),
+    # the `pipeline` node of the localize stage: how fast results come, not what they are
+    "pipeline": ("num_workers", "device", "frames_per_batch", "detector_batch_size", "pose_batch_size"),
+}
+# Bumped when a stage's outputs change meaning, so every cached stage of that name is rebuilt.
+STAGE_FORMAT = {"train_detector": 1, "train_pose": 1, "detect": 1, "localize": 1}
 
 
 def plain(node) -> Any:
@@ -55,22 +70,54 @@ def needs_pose(cfg: DictConfig) -> bool:
 
 
 def required_splits(cfg: DictConfig) -> list[str]:
-    """The splits a task reads (``task.splits`` of an experiment, ``task.split`` of one-split tasks) and the
-    training splits of the models it needs."""
-    splits = list(cfg.task.splits) if "splits" in cfg.task else [cfg.task.split]
-    for node, needed in ((cfg.detector, needs_detector(cfg)), (cfg.pose, needs_pose(cfg))):
-        if needed:
-            splits += training_splits(node)
+    """Every split a task reads, in order: its own (``task.splits``, ``task.split``, ``task.evaluate_splits``,
+    the threshold split of ``task.val_predictions``) and the training splits of the models it trains or needs."""
+    task = cfg.task
+    splits: list[str] = []
+    for key in ("splits", "split", "evaluate_splits"):
+        value = task.get(key)
+        splits += [value] if isinstance(value, str) else list(value or [])
+    if task.get("val_predictions") is not None:
+        splits.append(task.threshold_split)
+    models = {"train_detector": ["detector"], "train_pose": ["pose"]}.get(task.name, [])
+    if task.name == "experiment" or (
+        task.name == "localize" and not (task.detector_checkpoint and task.pose_checkpoint)
+    ):
+        models = [m for m, needed in (("detector", needs_detector(cfg)), ("pose", needs_pose(cfg))) if needed]
+    for model in models:
+        splits += training_splits(cfg[model])
     return list(dict.fromkeys(splits))
 
 
+def prepare_data(cfg: DictConfig) -> Path | None:
+    """Generate (synthetic) or check (released data) every split the task will read, before any work; None
+    for tasks that read no configured data (``convert_scenes``, ``evaluate`` with ``task.gt``)."""
+    if task_reads_no_data(cfg):
+        return None
+    return data_root(cfg, required_splits(cfg))
+
+
+def task_reads_no_data(cfg: DictConfig) -> bool:
+    task = cfg.task
+    return task.name == "convert_scenes" or (task.name == "evaluate" and task.get("gt") is not None)
+
+
+def _data(cfg: DictConfig) -> dict:
+    return without(cfg.data, NOT_RESULT["data"])
+
+
 def model_spec(cfg: DictConfig, model: str, fingerprints: Mapping[str, str]) -> dict:
-    """The training stage of ``model`` (``detector`` or ``pose``)."""
-    node = without(cfg[model], NOT_TRAINING)
+    """The training stage of ``model`` (``detector`` or ``pose``): its node, the Trainer it runs under, the data
+    settings and fingerprints, the seed, and the SAHI grid when the detector trains on crops."""
+    node = without(cfg[model], NOT_RESULT["model"])
+    node.pop("trainer", None)
+    trainer = plain(trainer_config(cfg, cfg[model]))
     spec = {
+        "format": STAGE_FORMAT[f"train_{model}"],
         model: node,
+        "trainer": {k: v for k, v in trainer.items() if k not in NOT_RESULT["trainer"]},
         "seed": cfg.seed,
-        "precision": cfg.trainer.precision,
+        "data_settings": _data(cfg),
         "data": {split: fingerprints[split] for split in training_splits(cfg[model])},
     }
     if model == "detector" and node.get("train_domain") == "sahi_crops":
@@ -80,8 +127,10 @@ def model_spec(cfg: DictConfig, model: str, fingerprints: Mapping[str, str]) -> 
 
 def detect_spec(cfg: DictConfig, split: str, fingerprint: str, detector: StageResult | None) -> dict:
     return {
+        "format": STAGE_FORMAT["detect"],
         "split": split,
         "data": fingerprint,
+        "data_settings": _data(cfg),
         "tiling": plain(cfg.tiling),
         "detector": detector.key if detector else None,
         "detector_input_size": cfg.detector.input_size if detector else None,
@@ -93,10 +142,12 @@ def localize_spec(
     cfg: DictConfig, split: str, fingerprint: str, detections: StageResult, pose: StageResult | None
 ) -> dict:
     return {
+        "format": STAGE_FORMAT["localize"],
         "split": split,
         "data": fingerprint,
+        "data_settings": _data(cfg),
         "detections": detections.key,
-        "pipeline": without(cfg.pipeline, RUNTIME_ONLY),
+        "pipeline": without(cfg.pipeline, NOT_RESULT["pipeline"]),
         "pose": pose.key if pose else None,
         "pose_inference": plain(cfg.pose.get("inference")) if pose else None,
     }

@@ -8,7 +8,7 @@ counts as built only when ``stage.json`` exists and every checksum matches, so
 - a stage being built by another process is waited for (a file lock per key), not duplicated;
 - a stage interrupted half way is rebuilt in the same folder, so builders that checkpoint resume;
 - a corrupt or missing output (a truncated checkpoint) is detected and the stage rebuilt, never used;
-- ``force`` rebuilds it from scratch.
+- ``force`` (stage names) rebuilds every stage of those names once per cache, from scratch.
 """
 
 from __future__ import annotations
@@ -99,6 +99,8 @@ class StageCache:
         if isinstance(force, str):
             force = [force]
         self.force = {str(name) for name in (force or ())}
+        # Stages rebuilt by ``force`` in this cache's lifetime: each is rebuilt once, then reused.
+        self.forced: set[Path] = set()
         self.results: list[StageResult] = []
 
     def stage_dir(self, name: str, spec: Mapping[str, Any]) -> Path:
@@ -147,10 +149,10 @@ class StageCache:
         folder = self.stage_dir(name, spec)
         folder.parent.mkdir(parents=True, exist_ok=True)
         with FileLock(str(folder) + ".lock"):
-            if name in self.force:
+            if name in self.force and folder not in self.forced:
                 log.info("stage %s/%s: forced rebuild", name, folder.name)
                 shutil.rmtree(folder, ignore_errors=True)
-                self.force.discard(name)
+                self.forced.add(folder)
             else:
                 cached = self.lookup(name, spec)
                 if cached is not None:

@@ -1,0 +1,150 @@
+"""A stage's key is everything it reads, resolved, minus a short documented list of settings that cannot
+change its result: every leaf of the composed config is mutated in turn, and each stage's key must change
+exactly when the stage reads that leaf and the leaf is not on the list.
+
+The expectations below are written from what each stage does, independently of ``specs.NOT_RESULT``."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+from omegaconf import OmegaConf
+
+from synloc_exp.orchestration.config import compose
+from synloc_exp.orchestration.specs import detect_spec, localize_spec, model_spec
+from synloc_exp.orchestration.stages import StageResult, stage_key
+from synloc_exp.training.trainer import trainer_config
+
+
+
+class _Fingerprints(dict):
+    """Every split's fingerprint (a split renamed by a mutation has its own)."""
+
+    def __missing__(self, split: str) -> str:
+        return f"fingerprint-of-{split}"
+
+
+FINGERPRINTS = _Fingerprints()
+DETECTOR = StageResult("train_detector", "detector-key", None, {})
+POSE = StageResult("train_pose", "pose-key", None, {})
+DETECTIONS = StageResult("detect", "detections-key", None, {})
+
+STAGES = {
+    "train_detector": lambda cfg: model_spec(cfg, "detector", FINGERPRINTS),
+    "train_pose": lambda cfg: model_spec(cfg, "pose", FINGERPRINTS),
+    "detect": lambda cfg: detect_spec(cfg, "test", "f", DETECTOR),
+    "localize": lambda cfg: localize_spec(cfg, "test", "f", DETECTIONS, POSE),
+}
+DATA_LOCATION = ("data.name", "data.root", "data.images_root", "data.splits", "data.workers")
+# What each stage reads (resolved config subtrees), and what of it cannot change its result.
+READS = {
+    "train_detector": (("detector", "seed", "data", "grid", "trainer"), DATA_LOCATION),
+    "train_pose": (("pose", "seed", "data", "trainer"), DATA_LOCATION),
+    "detect": (("tiling", "detector.input_size", "detector.inference", "data"), DATA_LOCATION),
+    "localize": (("pipeline", "pose.inference", "data"), DATA_LOCATION),
+}
+NOT_TRAINING = ("name", "inference", "data.num_workers", "data.val_batch_size", "epochs_by_domain")
+TRAINER_RUNTIME = ("accelerator", "log_every_n_steps", "enable_model_summary", "enable_progress_bar")
+PIPELINE_RUNTIME = ("num_workers", "device", "frames_per_batch", "detector_batch_size", "pose_batch_size")
+
+
+def _leaves(node, prefix=""):
+    if isinstance(node, dict):
+        for key, value in node.items():
+            yield from _leaves(value, f"{prefix}{key}.")
+    elif isinstance(node, list) and node and all(isinstance(v, int | float) for v in node):
+        yield prefix[:-1], node
+    elif not isinstance(node, list):
+        yield prefix[:-1], node
+
+
+def _mutated(value):
+    if isinstance(value, bool):
+        return not value
+    if isinstance(value, int):
+        return value + 3
+    if isinstance(value, float):
+        return value * 1.5 + 0.125
+    if isinstance(value, str):
+        return value + "_x"
+    if isinstance(value, list):
+        return [v * 2 + 1 for v in value]
+    return 7
+
+
+def _resolved(cfg, key: str):
+    value = OmegaConf.select(cfg, key)
+    return OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
+
+
+def _inputs(cfg, stage: str) -> dict:
+    """The resolved leaves the stage reads that can change its result (the test's own definition)."""
+    reads, ignored = READS[stage]
+    roots = {r.split(".")[0] for r in reads}
+    resolved = {r: _resolved(cfg, r) for r in roots}
+    model = {"train_detector": "detector", "train_pose": "pose"}.get(stage)
+    if model:
+        resolved["trainer"] = OmegaConf.to_container(trainer_config(cfg, cfg[model]), resolve=True)
+        resolved[model].pop("trainer", None)
+        ignored = ignored + tuple(f"{model}.{k}" for k in NOT_TRAINING) + tuple(f"trainer.{k}" for k in TRAINER_RUNTIME)
+        if stage == "train_detector" and resolved["detector"]["train_domain"] != "sahi_crops":
+            reads = tuple(r for r in reads if r != "grid")
+    if stage == "localize":
+        ignored = ignored + tuple(f"pipeline.{k}" for k in PIPELINE_RUNTIME)
+    return {
+        path: value
+        for path, value in _leaves(resolved)
+        if any(path == r or path.startswith(r + ".") for r in reads)
+        and not any(path == i or path.startswith(i + ".") for i in ignored)
+    }
+
+
+@pytest.fixture(scope="module", params=["A1", "C"])
+def base(request):
+    return compose([f"+experiment={request.param}"])
+
+
+def test_every_leaf_changes_exactly_the_stages_that_depend_on_it(base):
+    keys = {stage: stage_key(spec(base)) for stage, spec in STAGES.items()}
+    inputs = {stage: _inputs(base, stage) for stage in STAGES}
+    wrong = []
+    container = OmegaConf.to_container(base, resolve=False)
+    for path, value in _leaves(container):
+        if path.startswith(("hydra", "paths", "logger")) or (isinstance(value, str) and "${" in value):
+            continue  # interpolations are checked through the leaves they point to
+        cfg = copy.deepcopy(base)
+        OmegaConf.update(cfg, path, _mutated(value), force_add=True)
+        try:
+            for root in ("detector", "pose", "tiling", "pipeline", "data", "grid", "trainer"):
+                _resolved(cfg, root)
+        except Exception:  # noqa: BLE001 - a mutated leaf another one interpolates by name
+            continue
+        for stage, spec in STAGES.items():
+            changed = stage_key(spec(cfg)) != keys[stage]
+            expected = _inputs(cfg, stage) != inputs[stage]
+            if changed != expected:
+                wrong.append(f"{stage}: {path}={value!r} -> key changed {changed}, expected {expected}")
+    assert wrong == []
+
+
+@pytest.mark.parametrize(
+    "override, stages",
+    [
+        ("+trainer.limit_train_batches=1", {"train_detector", "train_pose"}),
+        ("+trainer.gradient_clip_val=1.0", {"train_detector"}),  # the pose recipe sets its own clip value
+        ("++trainer.accumulate_grad_batches=2", {"train_detector", "train_pose"}),
+        ("trainer=ddp", {"train_detector", "train_pose"}),
+        ("+data.scale=0.5", {"train_detector", "train_pose", "detect", "localize"}),
+        ("seed=3", {"train_detector", "train_pose"}),
+        ("pipeline.num_workers=5", set()),
+        ("detector.data.num_workers=7", set()),
+        ("trainer.enable_model_summary=false", set()),
+    ],
+)
+def test_debug_and_scale_out_settings_reach_the_keys(override, stages):
+    """What the issue found leaving the keys unchanged (a one-batch debug run poisoned the cache)."""
+    base = compose(["+experiment=A1"])
+    cfg = compose(["+experiment=A1", override])
+    changed = {stage for stage, spec in STAGES.items() if stage_key(spec(cfg)) != stage_key(spec(base))}
+    assert changed == stages
