@@ -377,7 +377,7 @@ def test_fullhd_scale_halves_pixels_and_keeps_cameras(tmp_path, make_split, coco
     assert full.meta(0)["width"] == 128, "scaling must not touch the unscaled dataset's annotations"
 
 
-def test_resolve_scale_auto_reads_the_first_image_header(tmp_path, make_split, coco):
+def test_resolve_scale_auto_reads_the_frame_headers(tmp_path, make_split, coco):
     _fullhd(tmp_path, make_split, coco)
     assert resolve_scale(tmp_path / "4k", "val", "auto", images_root=tmp_path / "hd") == pytest.approx(0.5)
     assert resolve_scale(tmp_path / "4k", "val", 0.25, images_root=tmp_path / "hd") == 0.25

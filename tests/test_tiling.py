@@ -134,6 +134,57 @@ def test_baat_invariants(frame, delta):
     assert np.all(windows[:, :2] <= grid[:, :2]) and np.all(windows[:, 2:] >= grid[:, 2:]), "a window shrank"
 
 
+def _paper_rule(window, boxes, width: int, height: int, delta: float, max_iter: int = 100):
+    """One window grown by the paper's rule, a box at a time: while some box is cut by the window (intersects
+    it without being inside it), take the smallest whole-pixel window holding the current one and every cut
+    box grown by ``delta``, clamped to the image."""
+    x1, y1, x2, y2 = (float(v) for v in window)
+    clipped = np.clip(boxes, 0.0, [width, height, width, height])
+    for _ in range(max_iter + 1):
+        cut = [
+            b
+            for b in clipped
+            if b[0] < x2
+            and b[2] > x1
+            and b[1] < y2
+            and b[3] > y1
+            and (b[0] < x1 or b[1] < y1 or b[2] > x2 or b[3] > y2)
+        ]
+        if not cut:
+            return np.array([x1, y1, x2, y2], dtype=np.int64)
+        for b in cut:
+            x1, y1 = min(x1, max(0.0, np.floor(b[0] - delta))), min(y1, max(0.0, np.floor(b[1] - delta)))
+            x2, y2 = max(x2, min(width, np.ceil(b[2] + delta))), max(y2, min(height, np.ceil(b[3] + delta)))
+    return None
+
+
+@settings(max_examples=150, deadline=None)
+@given(frame=frames_with_boxes(), delta=st.sampled_from([0.0, 1.5, 5.0]))
+def test_baat_windows_are_the_fixed_point_of_the_paper_rule(frame, delta):
+    """Each converged window is the smallest window holding its grid window and every box it cut on the way
+    (grown by delta), as the paper's rule iterates: a whole-frame answer or an over-grown window fails."""
+    width, height, slice_size, overlap, boxes, _ = frame
+    grid = sahi_grid(width, height, slice_size, overlap)
+    windows, _ = baat_windows(width, height, boxes, slice_size, overlap, delta=delta)
+    for start, window in zip(grid, windows, strict=True):
+        expected = _paper_rule(start, boxes, width, height, delta)
+        if expected is not None:
+            np.testing.assert_array_equal(window, expected)
+
+
+@settings(max_examples=80, deadline=None)
+@given(frame=frames_with_boxes(), delta=st.sampled_from([0.0, 5.0]))
+def test_baat_is_idempotent_and_leaves_uncut_windows_alone(frame, delta):
+    width, height, slice_size, overlap, boxes, _ = frame
+    grid = sahi_grid(width, height, slice_size, overlap)
+    windows, _ = baat_windows(width, height, boxes, slice_size, overlap, delta=delta)
+    again, rounds = expand_windows(windows, boxes, width, height, delta=delta)
+    np.testing.assert_array_equal(again, windows)
+    assert rounds == 0
+    uncut = ~partial_containment(grid, np.clip(boxes, 0.0, [width, height, width, height])).any(axis=1)
+    np.testing.assert_array_equal(windows[uncut], grid[uncut])
+
+
 @settings(max_examples=60, deadline=None)
 @given(frame=frames_with_boxes(), seed=st.integers(0, 2**32 - 1))
 def test_baat_is_invariant_to_box_order(frame, seed):

@@ -6,5 +6,5 @@ variant: 4k
 splits: [train, val, test, challenge]
 # Frames may live elsewhere than the annotations (e.g. full-HD frames beside the 4K annotation files).
 images_root: null
-# Pixel scale of the frames relative to the annotation files; `auto` reads it from the first image header.
+# Pixel scale of the frames relative to the annotation files; `auto` reads it from the frame headers (every frame must have the same scale).
 scale: auto

@@ -96,7 +96,7 @@ class SynLocDataset:
         return self.image_dir / self.images[index]["file_name"]
 
     def check_images(self, indices=None) -> None:
-        """Every (or the given) image file exists with its declared size; reads headers only."""
+        """Every (or the given) image file exists with its declared size and decodes to the end."""
         for index in range(len(self)) if indices is None else indices:
             check_image_file(self.image_path(index), self.images[index], str(self.ann_file), index)
 

@@ -7,9 +7,8 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from synloc_exp.data.dataset import SynLocDataset, check_layout, dataset_fingerprint
-from synloc_exp.data.format import annotation_path, image_size
+from synloc_exp.data.format import annotation_path, frame_scale, image_dir, load_annotations
 from synloc_exp.data.synthetic import ensure_dataset
-from synloc_exp.io import read_json
 
 
 def data_root(cfg: DictConfig, splits=None) -> Path:
@@ -30,15 +29,15 @@ def data_root(cfg: DictConfig, splits=None) -> Path:
 
 
 def resolve_scale(root: Path, split: str, scale, images_root=None) -> float:
-    """``scale: auto`` -> actual image width over declared width, read from the first image's header."""
+    """``scale: auto`` -> frame size over declared size, the same for every frame of the split.
+
+    The annotation file is validated before any entry is read, and every frame's header is compared with
+    its entry, so a bad file or one resized frame is named instead of rescaling the split.
+    """
     if scale != "auto":
         return float(scale)
-    images = read_json(annotation_path(root, split))["images"]
-    if not images:
-        return 1.0
-    first = min(images, key=lambda im: im["id"])
-    width, _ = image_size(Path(images_root or root) / split / first["file_name"])
-    return width / first["width"]
+    ann_file = annotation_path(root, split)
+    return frame_scale(load_annotations(ann_file), str(ann_file), image_dir(images_root or root, split))
 
 
 def open_split(cfg: DictConfig, split: str, root: Path | None = None) -> SynLocDataset:
