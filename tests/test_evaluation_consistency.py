@@ -19,29 +19,27 @@ from synloc_exp.evaluation import (  # noqa: E402
     plot_geometric_consistency,
     read_submission,
 )
-from synloc_exp.geometry import project_to_image  # noqa: E402
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "locsim"
 GT_PATH = FIXTURES / "gt.json"
 
 
 def exact_predictions(gt: dict, pelvis_scale: float = 1.0) -> list[dict]:
-    """Predictions at the ground truth: keypoints projected from keypoints_3d with the calibration, the
-    pelvis optionally moved towards the ground point (``pelvis_scale`` < 1 shortens the displacement)."""
-    images = {im["id"]: im for im in gt["images"]}
+    """Predictions at the ground truth: the 2D keypoints the devkit projected from keypoints_3d (stored in the
+    fixture by ``tools/make_locsim_fixtures.py``), the pelvis optionally moved towards the ground point
+    (``pelvis_scale`` < 1 shortens the displacement). The reference curve is computed by the project's own
+    camera model, so agreement tests it against the devkit's projection."""
     out = []
     for ann in gt["annotations"]:
-        image = images[ann["image_id"]]
-        pts = np.asarray(ann["keypoints_3d"], dtype=np.float64)[:, :3]
-        uv = project_to_image(image["camera_matrix"], image["dist_poly"], pts, image["width"], image["height"])
-        pelvis = uv[1] + pelvis_scale * (uv[0] - uv[1])
+        pelvis, ground = (np.asarray(p, dtype=np.float64)[:2] for p in ann["keypoints"])
+        pelvis = ground + pelvis_scale * (pelvis - ground)
         out.append(
             {
                 "image_id": ann["image_id"],
                 "category_id": 1,
                 "score": 0.9,
                 "position_on_pitch": ann["position_on_pitch"],
-                "keypoints": [*pelvis.tolist(), 1.0, *uv[1].tolist(), 1.0],
+                "keypoints": [*pelvis.tolist(), 1.0, *ground.tolist(), 1.0],
             }
         )
     return out
@@ -56,18 +54,19 @@ def test_predictions_at_the_ground_truth_are_consistent(gt):
     result = geometric_consistency(gt, exact_predictions(gt), near_field=(30.0, 45.0))
     m = result.metrics
     assert m["num_matched"] == len(gt["annotations"])
-    assert m["curve_mae_px"] < 1e-9 and abs(m["bias_px"]) < 1e-9 and m["near_field_mae_px"] < 1e-9
-    assert m["pearson"] == pytest.approx(1.0) and m["curve_pearson"] == pytest.approx(1.0)
+    # The stored keypoints are rounded to 1e-6 px; the two camera models agree to well below a millipixel.
+    assert m["curve_mae_px"] < 1e-4 and abs(m["bias_px"]) < 1e-4 and m["near_field_mae_px"] < 1e-4
+    assert m["pearson"] == pytest.approx(1.0, abs=1e-9) and m["curve_pearson"] == pytest.approx(1.0, abs=1e-9)
     assert result.distance.min() > 0 and (result.reference > 0).all()
 
 
 def test_a_shortened_displacement_shows_as_negative_bias(gt):
     result = geometric_consistency(gt, exact_predictions(gt, pelvis_scale=0.8), near_field=(30.0, 45.0))
     m = result.metrics
-    assert m["bias_px"] == pytest.approx(-0.2 * result.reference.mean(), rel=1e-9)
+    assert m["bias_px"] == pytest.approx(-0.2 * result.reference.mean(), rel=1e-6)
     assert m["curve_mae_px"] > 0.5
     near = (result.distance >= 30) & (result.distance < 45)
-    assert m["near_field_mae_px"] == pytest.approx(0.2 * result.reference[near].mean(), rel=1e-9)
+    assert m["near_field_mae_px"] == pytest.approx(0.2 * result.reference[near].mean(), rel=1e-6)
 
 
 def test_score_threshold_keeps_only_confident_matches(gt):
