@@ -138,21 +138,38 @@ def ray_cast_to_ground(camera_matrix, undist_poly, pixels_uv, width: float, heig
     of the camera (a pixel above the horizon, or a radius beyond the lens' field of view); ``xy`` is NaN
     there. The plane is reached through the homography of columns 0, 1, 3 of the camera matrix; its third
     homogeneous coordinate ``w`` gives the depth of the hit point as ``1 / w``. The arithmetic runs on
-    contiguous 1-D coordinate arrays: on (N, 2) rows numpy's strided reductions are several times slower.
+    contiguous 1-D coordinate arrays (on (N, 2) rows numpy's strided reductions are several times slower),
+    in place.
     """
     camera = _as_camera(camera_matrix)
     uv = _as_points(pixels_uv, 2, "pixels_uv")
-    x = (uv[:, 0] - (width - 1) / 2) / width
-    y = (uv[:, 1] - (height - 1) / 2) / width
+    # In-place arithmetic on 1-D arrays: each step is one pass over memory, with no temporaries.
+    x = uv[:, 0] - (width - 1) / 2
+    x /= width
+    y = uv[:, 1] - (height - 1) / 2
+    y /= width
     r_img = np.hypot(x, y)
-    angle = np.polyval(np.asarray(undist_poly, dtype=np.float64), r_img)
-    stretch = np.tan(angle) / np.maximum(r_img, _EPS)
+    poly = np.asarray(undist_poly, dtype=np.float64)
+    angle = np.full_like(r_img, poly[0])
+    for coefficient in poly[1:]:  # Horner's rule, the same operations as np.polyval
+        angle *= r_img
+        angle += coefficient
+    stretch = np.tan(angle)
+    stretch /= np.maximum(r_img, _EPS, out=r_img)
     x *= stretch
     y *= stretch
     h = np.linalg.inv(camera[:, [0, 1, 3]])
-    w = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+    w = h[2, 0] * x
+    w += h[2, 1] * y
+    w += h[2, 2]
+    xy = np.empty((len(x), 2))
     with np.errstate(divide="ignore", invalid="ignore"):
-        xy = np.stack([(h[0, 0] * x + h[0, 1] * y + h[0, 2]) / w, (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / w], axis=1)
+        for axis in (0, 1):
+            ground = h[axis, 0] * x
+            ground += h[axis, 1] * y
+            ground += h[axis, 2]
+            ground /= w
+            xy[:, axis] = ground
     valid = (camera_handedness(camera) * w > 0) & (angle < np.pi / 2) & np.isfinite(xy).all(1)
     xy[~valid] = np.nan
     return xy, valid
