@@ -17,7 +17,6 @@ from synloc_exp.orchestration.stages import StageResult, stage_key
 from synloc_exp.training.trainer import trainer_config
 
 
-
 class _Fingerprints(dict):
     """Every split's fingerprint (a split renamed by a mutation has its own)."""
 

@@ -23,8 +23,13 @@ from pycocotools.coco import COCO
 from pycocotools.cocoeval import COCOeval
 
 from synloc_exp.evaluation.inputs import (
+    GroundTruth,
+    Results,
+    annotation_where,
+    box_column,
     check_image_ids,
-    images_by_id,
+    gt_image_ids,
+    integer_column,
     load_gt,
     load_results,
     numeric_column,
@@ -62,9 +67,11 @@ def _gt_coco(gt: Mapping) -> COCO:
     return _coco({"images": list(gt["images"]), "annotations": anns, "categories": list(categories)})
 
 
-def _dt_coco(gt_coco: COCO, results: Sequence[Mapping], extra: Sequence[dict] | None = None) -> COCO:
+def _dt_coco(
+    gt_coco: COCO, results: Sequence[Mapping], extra: Sequence[dict] | None = None, source: str = "<results>"
+) -> COCO:
     """Results as ``loadRes`` makes them (ids from 1, area as COCO sets it), without mutating the input."""
-    areas = result_areas(results, results[0] if results else None)
+    areas = result_areas(results, results[0] if results else None, source)
     anns = [
         dict(r, id=j + 1, area=float(areas[j]), iscrowd=0, **(extra[j] if extra else {})) for j, r in enumerate(results)
     ]
@@ -130,21 +137,23 @@ def evaluate_locsim_pycocotools(
     results_source: str = "<results>",
 ) -> dict[str, float]:
     """mAP-LocSim with pycocotools' loops; same keys and numbers as the vectorized evaluator."""
-    images = images_by_id(gt)
-    check_image_ids(results, images, results_source, gt_source)
-    for k, r in enumerate(results):
-        if "category_id" not in r:
-            raise ValueError(f"{results_source}: {result_where(k, r)}: field 'category_id': missing")
+    ids = gt_image_ids(gt, gt_source)
+    result_ids = check_image_ids(results, ids, results_source, gt_source)
+    integer_column(results, "category_id", results_source, "an integer category id", result_where)
+    numeric_column(results, "score", None, results_source, "a finite number", result_where)
+    used, image_index = np.unique(result_ids, return_inverse=True)
+    entry = {int(i): image for i, image in zip(ids.tolist(), gt["images"], strict=True)}
     xy = detection_positions(
         results,
-        None if position == POSITION_PITCH else [images[r["image_id"]] for r in results],
+        None if position == POSITION_PITCH else [entry[int(i)] for i in used],
+        image_index=image_index,
         position=position,
         keypoint_index=keypoint_index,
         source=results_source,
+        gt_source=gt_source,
     )
-    numeric_column(results, "score", None, results_source, "a finite number", result_where)
     coco_gt = _gt_coco(gt)
-    coco_dt = _dt_coco(coco_gt, results, [{"_xy": xy[j]} for j in range(len(results))])
+    coco_dt = _dt_coco(coco_gt, results, [{"_xy": xy[j]} for j in range(len(results))], results_source)
     ev = PycocoLocSimEval(coco_gt, coco_dt, tau)
     with _quiet():
         ev.evaluate()
@@ -164,27 +173,34 @@ def evaluate_locsim_pycocotools(
     return stats
 
 
+def check_box_inputs(gt, results) -> tuple[GroundTruth, Results]:
+    """Load and validate what box AP reads: every result's ``image_id`` (an image of the ground truth),
+    ``category_id``, ``score`` and ``bbox`` (finite, w, h >= 0); every annotation's ``bbox`` and ``area``."""
+    gt, results = load_gt(gt), load_results(results)
+    (gt_data, gt_source), (items, source) = gt, results
+    check_image_ids(items, gt_image_ids(gt_data, gt_source), source, gt_source)
+    integer_column(items, "category_id", source, "an integer category id", result_where)
+    numeric_column(items, "score", None, source, "a finite number", result_where)
+    box_column(items, source)
+    anns = gt_data["annotations"]
+    expected = "[x, y, w, h] of 4 finite numbers (box AP needs the ground-truth boxes)"
+    numeric_column(anns, "bbox", 4, gt_source, expected, annotation_where)
+    numeric_column(anns, "area", None, gt_source, "a finite number (box AP needs the areas)", annotation_where)
+    return gt, results
+
+
 def evaluate_boxes(gt, results, area_scale: float = 1.0) -> dict[str, float]:
     """The twelve COCO box statistics (pycocotools), keys :data:`BOX_KEYS`, as fractions.
 
-    ``gt``: path or loaded dict (ground-truth ``area`` is the release's segmentation area); ``results``:
-    path or list of ``{image_id, category_id, bbox, score}``. ``area_scale`` multiplies COCO's S/M/L area
-    ranges: ``(width / 3840) ** 2`` keeps the paper's 4K meaning of small, medium and large on frames of
-    another size (at 960 px every athlete is COCO-small otherwise). Only AP/AR_S/M/L depend on it.
+    ``gt``: path, loaded dict or :class:`~synloc_exp.evaluation.inputs.GroundTruth` (ground-truth ``area`` is
+    the release's segmentation area); ``results``: path, list of ``{image_id, category_id, bbox, score}`` or
+    :class:`~synloc_exp.evaluation.inputs.Results`. ``area_scale`` multiplies COCO's S/M/L area ranges:
+    ``(width / 3840) ** 2`` keeps the paper's 4K meaning of small, medium and large on frames of another
+    size (at 960 px every athlete is COCO-small otherwise). Only AP/AR_S/M/L depend on it.
     """
-    gt_data, gt_source = load_gt(gt)
-    items, source = load_results(results)
-    check_image_ids(items, images_by_id(gt_data), source, gt_source)
-    numeric_column(items, "bbox", 4, source, "[x, y, w, h] in pixels", result_where)
-    numeric_column(items, "score", None, source, "a finite number", result_where)
-    for k, r in enumerate(items):
-        if "category_id" not in r:
-            raise ValueError(f"{source}: {result_where(k, r)}: field 'category_id': missing")
-    for k, a in enumerate(gt_data["annotations"]):
-        if "bbox" not in a or "area" not in a:
-            raise ValueError(f"{gt_source}: annotations[{k}] (id {a.get('id', '?')}): box AP needs 'bbox' and 'area'")
+    (gt_data, _), (items, source) = check_box_inputs(gt, results)
     coco_gt = _gt_coco(gt_data)
-    coco_dt = _dt_coco(coco_gt, items)
+    coco_dt = _dt_coco(coco_gt, items, source=source)
     ev = COCOeval(coco_gt, coco_dt, "bbox")
     if area_scale != 1.0:
         ev.params.areaRng = [[lo * area_scale, hi * area_scale] for lo, hi in ev.params.areaRng]

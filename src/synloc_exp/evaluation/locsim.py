@@ -28,9 +28,13 @@ import numpy as np
 from synloc_exp.evaluation.inputs import (
     EvaluationInputError,
     annotation_where,
+    box_column,
+    calibration,
     check_image_ids,
     field_error,
-    images_by_id,
+    gt_image_ids,
+    integer_column,
+    keypoint_arrays,
     keypoint_column,
     load_gt,
     load_results,
@@ -167,23 +171,57 @@ def _outside(area: np.ndarray, area_range: tuple[float, float]) -> np.ndarray:
     return (area < area_range[0]) | (area > area_range[1])
 
 
-def result_areas(items: Sequence[Mapping], first: Mapping | None) -> np.ndarray:
-    """Detection areas as COCO's ``loadRes`` sets them (only the "all" range's ignore flag depends on it)."""
+def result_areas(
+    items: Sequence[Mapping],
+    first: Mapping | None,
+    source: str = "<results>",
+    where: Callable[[int, Mapping], str] = result_where,
+) -> np.ndarray:
+    """Detection areas as COCO's ``loadRes`` sets them (only the "all" range's ignore flag depends on them).
+
+    ``first`` (the first result of the file) decides, as in ``loadRes``: when it has a box, every item's area
+    is its box's w * h; else when it has keypoints, the extent of its keypoints; else its ``area`` (0 without).
+    An item without the field the rule reads is an error here (``loadRes`` would raise ``KeyError``). The
+    numbers need not be finite: a NaN area, like COCO's, does not mark the detection ignored.
+    """
     if first is not None and first.get("bbox"):
-        return np.asarray([r["bbox"][2] * r["bbox"][3] for r in items], dtype=np.float64)
+        expected = "[x, y, w, h] as results[0] has (COCO's loadRes reads every detection's area from its box)"
+        box = numeric_column(items, "bbox", 4, source, expected, where, finite=False)
+        return box[:, 2] * box[:, 3]
     if first is not None and "keypoints" in first:
-        try:
-            kp = np.asarray([r["keypoints"] for r in items], dtype=np.float64).reshape(len(items), -1, 3)
+        expected = (
+            "[u, v, s, ...] (flat or nested) as results[0] has "
+            "(COCO's loadRes reads every detection's area from its keypoints)"
+        )
+        kp = keypoint_arrays(items, source, expected, where)
+        if isinstance(kp, np.ndarray):
             return np.ptp(kp[:, :, 0], axis=1) * np.ptp(kp[:, :, 1], axis=1)
-        except ValueError:  # keypoint lists of different lengths
-            kps = [np.asarray(r["keypoints"], dtype=np.float64).reshape(-1, 3) for r in items]
-            return np.asarray([np.ptp(k[:, 0]) * np.ptp(k[:, 1]) for k in kps], dtype=np.float64)
-    return np.asarray([r.get("area", 0.0) for r in items], dtype=np.float64)
+        return np.asarray([np.ptp(k[:, 0]) * np.ptp(k[:, 1]) for k in kp], dtype=np.float64)
+    return numeric_column(items, "area", None, source, "a number", where, finite=False, default=0.0)
 
 
 def _stable_group_order(group: np.ndarray, key: np.ndarray | None = None) -> np.ndarray:
     keys = (np.arange(len(group)), group) if key is None else (np.arange(len(group)), key, group)
     return np.lexsort(keys)
+
+
+def _gt_areas(items: Sequence[Mapping], source: str, where: Callable[[int, Mapping], str]) -> np.ndarray:
+    """Annotation areas: ``area``, or, as xtcocotools without it, 0.53 * the box's w * h (0 without a box).
+    SynLoc's ground truth always has ``area``: the fallback runs entry by entry."""
+    if all("area" in a for a in items):
+        return numeric_column(items, "area", None, source, "a finite number", where)
+    areas = np.zeros(len(items))
+    for j, a in enumerate(items):
+
+        def here(_: int, item: Mapping, j=j) -> str:
+            return where(j, item)
+
+        if "area" in a:
+            areas[j] = numeric_column([a], "area", None, source, "a finite number", here)[0]
+        elif "bbox" in a:
+            box = numeric_column([a], "bbox", 4, source, "[x, y, w, h] of 4 finite numbers", here)[0]
+            areas[j] = box[2] * box[3] * 0.53
+    return areas
 
 
 def prepare(
@@ -196,43 +234,48 @@ def prepare(
     results_source: str = "<results>",
     max_detections: int = MAX_DETECTIONS,
 ) -> Prepared:
-    """Validate and flatten ground truth and detections (see :class:`Prepared`)."""
-    images = images_by_id(gt)
-    image_ids = np.asarray(sorted(images), dtype=np.int64)
-    index_of = {int(i): k for k, i in enumerate(image_ids)}
+    """Validate and flatten ground truth and detections (see :class:`Prepared`).
+
+    Validates, vectorized, exactly what the metric reads: the images' ids; the annotations' ``image_id``,
+    ``category_id``, ``iscrowd``, ``position_on_pitch`` and ``area``; every result's ``image_id``,
+    ``category_id`` and ``score``; and, of the detections evaluated (the 100 best of each image), the
+    position source (``position_on_pitch``, keypoint ``keypoint_index`` or the box, with the images'
+    calibration for the last two) and the field their area is read from (:func:`result_areas`).
+    """
+    file_ids = gt_image_ids(gt, gt_source)
+    by_id = np.argsort(file_ids, kind="stable")
+    image_ids = file_ids[by_id]
     category = _category_id(gt, gt_source)
 
-    anns = [(k, a) for k, a in enumerate(gt["annotations"]) if a.get("category_id") == category]
-    for k, a in anns:
-        if a.get("image_id") not in index_of:
-            raise field_error(gt_source, annotation_where(k, a), a, "image_id", "the id of an image in images[]")
-        if a.get("iscrowd", 0):
-            raise field_error(
-                gt_source, annotation_where(k, a), a, "iscrowd", "0 (crowd annotations are not part of SynLoc)"
-            )
-    gt_items = [a for _, a in anns]
-    gt_all_index = np.asarray([k for k, _ in anns], dtype=np.int64)
-    gt_image = np.asarray([index_of[a["image_id"]] for a in gt_items], dtype=np.int64)
-    gt_xy = numeric_column(
-        gt_items,
-        "position_on_pitch",
-        2,
-        gt_source,
-        "[x, y] in metres",
-        lambda j, a: annotation_where(int(gt_all_index[j]), a),
-    )
-    # xtcocotools falls back to 0.53 * box area without 'area'; SynLoc's ground truth always has it.
-    gt_area = np.asarray(
-        [a["area"] if "area" in a else (a["bbox"][2] * a["bbox"][3] * 0.53 if "bbox" in a else 0.0) for a in gt_items],
-        dtype=np.float64,
-    )
+    annotations = gt["annotations"]
+    ann_category = integer_column(annotations, "category_id", gt_source, "an integer", annotation_where)
+    gt_all_index = np.flatnonzero(ann_category == category)
+    gt_items = [annotations[k] for k in gt_all_index]
+
+    def ann_where(j: int, a: Mapping) -> str:
+        return annotation_where(int(gt_all_index[j]), a)
+
+    expected_image = "the id of an image in images[]"
+    ann_image_id = integer_column(gt_items, "image_id", gt_source, expected_image, ann_where)
+    gt_image = np.searchsorted(image_ids, ann_image_id)
+    unknown = np.flatnonzero(~np.isin(ann_image_id, image_ids))
+    if len(unknown):
+        j = int(unknown[0])
+        raise field_error(gt_source, ann_where(j, gt_items[j]), gt_items[j], "image_id", expected_image)
+    crowd = [j for j, a in enumerate(gt_items) if a.get("iscrowd", 0)]
+    if crowd:
+        j = crowd[0]
+        raise field_error(
+            gt_source, ann_where(j, gt_items[j]), gt_items[j], "iscrowd", "0 (crowd annotations are not part of SynLoc)"
+        )
+    gt_xy = numeric_column(gt_items, "position_on_pitch", 2, gt_source, "[x, y] in metres", ann_where)
+    gt_area = _gt_areas(gt_items, gt_source, ann_where)
     order = _stable_group_order(gt_image)
 
-    check_image_ids(results, index_of, results_source, gt_source)
-    for k, r in enumerate(results):
-        if "category_id" not in r:
-            raise field_error(results_source, result_where(k, r), r, "category_id", f"{category} (person)")
-    kept = np.asarray([k for k, r in enumerate(results) if r["category_id"] == category], dtype=np.int64)
+    result_image_id = check_image_ids(results, image_ids, results_source, gt_source)
+    expected_category = f"an integer category id ({category}: person)"
+    result_category = integer_column(results, "category_id", results_source, expected_category, result_where)
+    kept = np.flatnonzero(result_category == category)
     if len(kept) < len(results):
         log.warning(
             "%s: %d detection(s) of another category than %d are not evaluated",
@@ -241,7 +284,7 @@ def prepare(
             category,
         )
     dt_items = [results[k] for k in kept]
-    dt_image = np.asarray([index_of[r["image_id"]] for r in dt_items], dtype=np.int64)
+    dt_image = np.searchsorted(image_ids, result_image_id[kept])
     score = numeric_column(
         dt_items, "score", None, results_source, "a finite number", lambda j, r: result_where(int(kept[j]), r)
     )
@@ -252,14 +295,25 @@ def prepare(
     dt_image, score, dt_index = dt_image[keep], score[keep], dt_index[keep]
     dt_items = [results[k] for k in dt_index]
 
+    def dt_where(j: int, r: Mapping) -> str:
+        return result_where(int(dt_index[j]), r)
+
+    images = None
+    camera_index = None
+    if position != POSITION_PITCH:
+        used, camera_index = np.unique(dt_image, return_inverse=True)
+        images = [gt["images"][int(by_id[i])] for i in used]
     dt_xy = detection_positions(
         dt_items,
-        None if position == POSITION_PITCH else [images[int(image_ids[i])] for i in dt_image],
+        images,
+        image_index=camera_index,
         position=position,
         keypoint_index=keypoint_index,
         source=results_source,
-        where=lambda j, r: result_where(int(dt_index[j]), r),
+        gt_source=gt_source,
+        where=dt_where,
     )
+    first = results[0] if len(results) else None
     return Prepared(
         image_ids=image_ids,
         gt_image=gt_image[order],
@@ -269,7 +323,7 @@ def prepare(
         dt_image=dt_image,
         dt_score=score,
         dt_xy=dt_xy,
-        dt_area_ignore=_outside(result_areas(dt_items, results[0] if results else None), AREA_ALL),
+        dt_area_ignore=_outside(result_areas(dt_items, first, results_source, dt_where), AREA_ALL),
         dt_index=dt_index,
     )
 
@@ -278,16 +332,19 @@ def detection_positions(
     items: Sequence[Mapping],
     images: Sequence[Mapping] | None,
     *,
+    image_index: np.ndarray | None = None,
     position: str = POSITION_PITCH,
     keypoint_index: int | None = None,
     source: str = "<results>",
+    gt_source: str = "<ground truth>",
     where: Callable[[int, Mapping], str] = result_where,
 ) -> np.ndarray:
-    """(D, 2) pitch positions of detections, taken as the devkit takes them.
+    """(D, 2) pitch positions of D detections, taken as the devkit takes them.
 
     ``position``: ``"position_on_pitch"`` (the field itself), ``"keypoint"`` (keypoint ``keypoint_index``
     ray-cast to the ground) or ``"bbox"`` (the box bottom centre (x + w/2, y + h) ray-cast, the devkit's
-    ``BBoxLocSimCOCOeval``). ``images``: the COCO image entry of each detection (for the two ray casts).
+    ``BBoxLocSimCOCOeval``). ``images``: the C COCO image entries whose calibration the two ray casts use,
+    detection d in image ``image_index[d]`` (default: C == D, one entry per detection).
     """
     n = len(items)
     if position == POSITION_PITCH:
@@ -301,27 +358,14 @@ def detection_positions(
             raise ValueError(f"position_from_keypoint_index must be a keypoint index >= 0, got {keypoint_index}")
         uv = keypoint_column(items, int(keypoint_index), source, where)
     elif position == POSITION_BBOX:
-        box = numeric_column(items, "bbox", 4, source, "[x, y, w, h] in pixels", where)
+        box = box_column(items, source, where)
         uv = np.stack([box[:, 0] + box[:, 2] / 2, box[:, 1] + box[:, 3]], axis=1)
     else:
         raise ValueError(f"unknown position source {position!r}")
-    # Calibrations are read once per distinct image entry, then gathered per detection.
-    slot: dict[int, int] = {}
-    which = np.asarray([slot.setdefault(id(image), len(slot)) for image in images], dtype=np.int64)
-    distinct = list({id(image): image for image in images}.values())
-    for im in distinct:
-        for field in ("camera_matrix", "undist_poly", "width", "height"):
-            if field not in im:
-                raise EvaluationInputError(
-                    f"ground truth: images (id {im.get('id', '?')}): field {field!r}: expected the calibration "
-                    f"needed to ray-cast the detections' {position} to the ground"
-                )
-    cameras = np.asarray([im["camera_matrix"] for im in distinct], dtype=np.float64).reshape(len(distinct), -1, 4)
-    polys = np.asarray([im["undist_poly"] for im in distinct], dtype=np.float64).reshape(len(distinct), -1)
-    width = np.asarray([im["width"] for im in distinct], dtype=np.float64)[which]
-    height = np.asarray([im["height"] for im in distinct], dtype=np.float64)[which]
+    which = np.arange(n) if image_index is None else np.asarray(image_index, dtype=np.int64)
+    cameras, polys, width, height = calibration(images, gt_source, f"ray-cast the detections' {position} to the ground")
     with np.errstate(divide="ignore", invalid="ignore"):
-        xy = image_to_ground(cameras[:, :3], polys, normalized_pixels_float32(uv, width, height), which)
+        xy = image_to_ground(cameras, polys, normalized_pixels_float32(uv, width[which], height[which]), which)
     bad = np.flatnonzero(~np.isfinite(xy).all(1))
     if len(bad):
         j = int(bad[0])
@@ -487,7 +531,11 @@ def summarize(
     }
 
 
-def _evaluate_prepared(prep: Prepared, tau: float, score_threshold: float | None) -> dict:
+def prepared_statistics(prep: Prepared, tau: float, score_threshold: float | None) -> dict[str, float]:
+    """The LocSim statistics (:data:`LOCSIM_KEYS`) of prepared inputs at one ``tau``: one :func:`prepare`
+    serves every tau and threshold."""
+    if tau <= 0:
+        raise ValueError(f"tau must be a positive distance in metres, got {tau}")
     n_images = len(prep.image_ids)
     match = greedy_match(prep, tau)
     matched = match >= 0
@@ -521,6 +569,15 @@ def position_mode(position_from_keypoint_index: int | None, bbox: bool) -> tuple
     return POSITION_KEYPOINT, int(position_from_keypoint_index)
 
 
+def prepare_inputs(gt, results, *, position_from_keypoint_index: int | None = None, bbox: bool = False) -> Prepared:
+    """:func:`prepare` of a ground truth and results given as paths, loaded data or :class:`GroundTruth` /
+    :class:`Results` (whose names the messages keep), the position taken as the metric takes it."""
+    gt_data, gt_source = load_gt(gt)
+    items, source = load_results(results)
+    position, k = position_mode(position_from_keypoint_index, bbox)
+    return prepare(gt_data, items, position=position, keypoint_index=k, gt_source=gt_source, results_source=source)
+
+
 def locsim_statistics(
     gt,
     results,
@@ -533,11 +590,8 @@ def locsim_statistics(
     """The vectorized LocSim statistics (:func:`synloc_exp.evaluation.evaluate_locsim`'s, its default backend)."""
     if tau <= 0:
         raise ValueError(f"tau must be a positive distance in metres, got {tau}")
-    gt_data, gt_source = load_gt(gt)
-    items, source = load_results(results)
-    position, k = position_mode(position_from_keypoint_index, bbox)
-    prep = prepare(gt_data, items, position=position, keypoint_index=k, gt_source=gt_source, results_source=source)
-    return _evaluate_prepared(prep, tau, score_threshold)
+    prep = prepare_inputs(gt, results, position_from_keypoint_index=position_from_keypoint_index, bbox=bbox)
+    return prepared_statistics(prep, tau, score_threshold)
 
 
 def match_locsim(
@@ -553,10 +607,7 @@ def match_locsim(
     Indices refer to the results list and to ``gt["annotations"]``; only the 100 best-scoring detections of
     each image take part, as in the metric.
     """
-    gt_data, gt_source = load_gt(gt)
-    items, source = load_results(results)
-    position, k = position_mode(position_from_keypoint_index, False)
-    prep = prepare(gt_data, items, position=position, keypoint_index=k, gt_source=gt_source, results_source=source)
+    prep = prepare_inputs(gt, results, position_from_keypoint_index=position_from_keypoint_index)
     match = greedy_match(prep, tau, np.asarray([locsim_threshold]))[0]
     hit = match >= 0
     return prep.dt_index[hit], prep.gt_index[match[hit]]

@@ -25,6 +25,7 @@ from synloc_exp.evaluation import (
     plot_geometric_consistency,
     val_score_threshold,
 )
+from synloc_exp.evaluation.inputs import load_gt
 from synloc_exp.io import write_json
 
 log = logging.getLogger(__name__)
@@ -54,13 +55,17 @@ def run(cfg: DictConfig, tracker) -> dict[str, float]:
     if task.predictions is None:
         raise ValueError("task=evaluate needs task.predictions=<results json>")
     split = task.split
-    predictions = {split: str(task.predictions)}
+    files = {split: str(task.predictions)}
     if task.val_predictions is not None and split != task.threshold_split:
-        predictions = {task.threshold_split: str(task.val_predictions), **predictions}
+        files = {task.threshold_split: str(task.val_predictions), **files}
     threshold, threshold_from = _threshold(task)
     tracker.set_tags({"threshold_from": threshold_from})
     kp = task.position_from_keypoint_index
-    ground_truth = _ground_truth(cfg, list(predictions))
+    # Each file is read once: the same parsed data is scored, counted and exported, and every message
+    # names its path.
+    ground_truth = {s: load_gt(path) for s, path in _ground_truth(cfg, list(files)).items()}
+    predictions = {s: load_results(path) for s, path in files.items()}
+    results = predictions[split]
     result = evaluate(
         ground_truth,
         predictions,
@@ -86,7 +91,7 @@ def run(cfg: DictConfig, tracker) -> dict[str, float]:
             },
             f"geometric_consistency_curves_{name}.json",
         )
-    results, source = load_results(str(task.predictions))
+    items, source = results
     if task.submission is not None:
         zip_path = export_submission(
             results,
@@ -99,7 +104,7 @@ def run(cfg: DictConfig, tracker) -> dict[str, float]:
         log.info("submission written to %s", zip_path)
     metrics_path = write_json(Path(cfg.paths.output_dir) / "metrics.json", result.metrics, indent=1)
     tracker.log_artifact(metrics_path)
-    tracker.log_params({"evaluate.predictions_file": source, "evaluate.num_predictions": len(results)})
+    tracker.log_params({"evaluate.predictions_file": source, "evaluate.num_predictions": len(items)})
     rows = {f"{s} LocSim tau={tau:g}": stats for (s, tau), stats in result.locsim.items()}
     extra = [
         f"{s} {name}: "
