@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import logging
-from collections.abc import Callable
+import signal
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +21,27 @@ from synloc_exp.training.trainer import seed_all
 log = logging.getLogger(__name__)
 
 TaskFn = Callable[[DictConfig, Any], dict[str, float]]
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the process is, like Ctrl+C: the open runs are closed as KILLED."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated(f"received {signal.Signals(signum).name}")
+
+
+@contextlib.contextmanager
+def sigterm_raises() -> Iterator[None]:
+    """Within, SIGTERM raises :class:`Terminated` (by default it ends the process with no cleanup at all)."""
+    if threading.current_thread() is not threading.main_thread():  # only the main thread may set handlers
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
 def resolve_task(dotted: str) -> TaskFn:
@@ -60,7 +84,13 @@ def save_resolved_config(cfg: DictConfig, output_dir: Path) -> Path:
 
 
 def run_task(cfg: DictConfig, tracker=None) -> dict[str, float]:
-    """Seed, open the run, call ``cfg.task.fn``, log its metrics; FAILED with the error on exception."""
+    """Seed, open the run, call ``cfg.task.fn``, log its metrics; on exception the run ends FAILED with the
+    error, or KILLED on Ctrl+C or SIGTERM."""
+    with sigterm_raises():
+        return _run_task(cfg, tracker)
+
+
+def _run_task(cfg: DictConfig, tracker) -> dict[str, float]:
     fn = resolve_task(cfg.task.fn)
     output_dir = Path(cfg.paths.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)

@@ -1,14 +1,16 @@
 """Sweeps: a parent MLflow run for a Hydra multirun, and the ablation summary written as jobs finish.
 
 ``hydra.callbacks.sweep`` (set by the files in ``sweeps/``) points here. Before any job starts, in the
-launching process, the tracking database is created (parallel jobs crash in SQLite's schema migration
-otherwise) together with the parent run; its id reaches the jobs through ``SYNLOC_PARENT_RUN_ID`` (the
+launching process, the parent run is created; its id reaches the jobs through ``SYNLOC_PARENT_RUN_ID`` (the
 submitit launcher forwards the environment). After every job the summary is rewritten from the results
-the jobs left in the sweep folder, so a failed job still leaves the tables of the others.
+the jobs left in the sweep folder, so a failed job still leaves the tables of the others. A sweep stopped
+before its end (Ctrl+C, SIGTERM) leaves its parent run KILLED.
 """
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import logging
 import os
 import shutil
@@ -20,7 +22,8 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
 from synloc_exp.io import atomic_write, read_json
-from synloc_exp.orchestration.tracking import MlflowTracker, ensure_experiment, git_commit
+from synloc_exp.orchestration.runner import sigterm_raises
+from synloc_exp.orchestration.tracking import MlflowTracker, git_commit
 from synloc_exp.reporting.experiment_report import comparison_figure
 from synloc_exp.reporting.summary import render
 
@@ -58,6 +61,11 @@ class SweepTracking(Callback):
         self.summary_dir = Path(summary_dir)
         self.enabled = enabled
         self.failed: list[str] = []
+        self._until_end = contextlib.ExitStack()
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Launchers (submitit, joblib) pickle the callbacks into the jobs; the guard stays in this process.
+        return {**self.__dict__, "_until_end": contextlib.ExitStack()}
 
     def _parent(self) -> MlflowTracker | None:
         run_id = os.environ.get(PARENT_ENV)
@@ -67,7 +75,6 @@ class SweepTracking(Callback):
         if not self.enabled:
             return
 
-        ensure_experiment(self.tracking_uri, self.experiment_name)
         parent = MlflowTracker.start(
             self.tracking_uri,
             self.experiment_name,
@@ -81,6 +88,15 @@ class SweepTracking(Callback):
         )
         os.environ[PARENT_ENV] = parent.run_id
         log.info("sweep %s: parent run %s (%s)", self.name, parent.run_id, self.tracking_uri)
+        # Hydra calls on_multirun_end only after the last job: a stopped sweep closes its parent at exit.
+        self._until_end.enter_context(sigterm_raises())
+        atexit.register(self._close_stopped)
+        self._until_end.callback(atexit.unregister, self._close_stopped)
+
+    def _close_stopped(self) -> None:
+        parent = self._parent()
+        if parent is not None:
+            parent.finish("KILLED")
 
     def on_job_end(self, config: DictConfig, job_return: JobReturn, **kwargs: Any) -> None:
         if job_return.status == JobStatus.FAILED:
@@ -95,6 +111,7 @@ class SweepTracking(Callback):
         parent = self._parent()
         if parent is not None:
             parent.finish("FAILED" if self.failed else "FINISHED")
+        self._until_end.close()
 
     def write_summary(self, config: DictConfig, final: bool) -> Path | None:
 

@@ -4,6 +4,11 @@ The tracker talks to MLflow through an explicit ``MlflowClient(tracking_uri)``: 
 implicit ``./mlruns``; child runs (training stages, sweep members) are ordinary runs tagged with
 ``mlflow.parentRunId``. Artifacts go to ``<project root>/mlartifacts`` unless the experiment already exists
 on a server with its own artifact store.
+
+Every run records the process that owns it (``synloc.pid``, ``synloc.host``, ``synloc.process_start``). A run
+ends FINISHED, FAILED on an error, or KILLED on Ctrl+C or SIGTERM; one whose process died without a word
+(SIGKILL, out of memory) is marked KILLED by the next start of the same stage or sweep, which links it as
+``synloc.previous_run_id``.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ import contextlib
 import logging
 import math
 import os
+import socket
 import subprocess
 import time
 import traceback
@@ -19,10 +25,19 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
+from filelock import FileLock
+
 log = logging.getLogger(__name__)
 
 PARAM_VALUE_LIMIT = 6000
 BATCH = 100
+PARENT_TAG = "mlflow.parentRunId"
+PID_TAG = "synloc.pid"
+HOST_TAG = "synloc.host"
+START_TAG = "synloc.process_start"
+PREVIOUS_TAG = "synloc.previous_run_id"
+
+_prepared_stores: set[str] = set()
 
 
 def git_commit(root: str | os.PathLike) -> str:
@@ -39,19 +54,124 @@ def git_commit(root: str | os.PathLike) -> str:
     return f"{commit}-dirty" if dirty else commit
 
 
+def _sqlite_path(tracking_uri: str) -> Path | None:
+    prefix = "sqlite:///"
+    return Path(tracking_uri[len(prefix) :]) if tracking_uri.startswith(prefix) else None
+
+
 def _local_artifact_root(tracking_uri: str) -> str | None:
     """``file://<db folder>/mlartifacts`` for a sqlite tracking URI, None for servers."""
-    prefix = "sqlite:///"
-    if not tracking_uri.startswith(prefix):
+    db = _sqlite_path(tracking_uri)
+    return None if db is None else (db.parent / "mlartifacts").resolve().as_uri()
+
+
+def prepare_tracking_store(tracking_uri: str) -> None:
+    """Create (and migrate to the current schema) a SQLite tracking database, once per process.
+
+    MLflow builds the schema when a process first opens an empty database; processes doing it at the same
+    time (parallel jobs on a fresh database) crash in alembic's migration, so it happens under ``<db>.lock``.
+    Servers and other databases are left to MLflow.
+    """
+    if tracking_uri in _prepared_stores:
+        return
+    db = _sqlite_path(tracking_uri)
+    if db is not None:
+        from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
+
+        with FileLock(f"{db}.lock"):
+            SqlAlchemyStore(tracking_uri, _local_artifact_root(tracking_uri))
+    _prepared_stores.add(tracking_uri)
+
+
+def _client(tracking_uri: str):
+    """An ``MlflowClient`` on a prepared store: every client of this module is opened here."""
+    from mlflow.tracking import MlflowClient
+
+    prepare_tracking_store(tracking_uri)
+    return MlflowClient(tracking_uri)
+
+
+def interrupted(error: BaseException | None) -> bool:
+    """Whether ``error`` is Ctrl+C or SIGTERM, or was raised while handling one (Lightning answers Ctrl+C
+    with ``SystemExit(1)``)."""
+    while error is not None:
+        if isinstance(error, KeyboardInterrupt):
+            return True
+        error = error.__cause__ or error.__context__
+    return False
+
+
+def _process_start(pid: int) -> str:
+    """When process ``pid`` started (boot id and start tick from /proc), so that a reused pid does not pass
+    for the run's owner; empty without /proc, where only the pid is compared."""
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return ""
+    return f"{boot}/{stat.rsplit(')', 1)[1].split()[19]}"
+
+
+def _owner_tags() -> dict[str, str]:
+    pid = os.getpid()
+    return {PID_TAG: str(pid), HOST_TAG: socket.gethostname(), START_TAG: _process_start(pid)}
+
+
+def _owner_gone(tags: Mapping[str, str]) -> bool:
+    """Whether the process that owns a run has ended; False when that cannot be known (another host, or a
+    run without owner tags)."""
+    if PID_TAG not in tags or tags.get(HOST_TAG) != socket.gethostname():
+        return False
+    pid = int(tags[PID_TAG])
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # alive, another user's
+        pass
+    return tags.get(START_TAG, "") != _process_start(pid)
+
+
+def _close_dead_runs(client, experiment_id: str, run_name: str | None, tags: Mapping[str, str]) -> str | None:
+    """Mark KILLED the RUNNING runs of the stage about to start whose process is gone, with the RUNNING runs
+    under them whose process is gone too; return the newest of the former.
+
+    The same stage: the same run name and ``stage_key`` tag (a cached stage, whichever experiment builds it),
+    or the same run name and parent (a sweep's parent run, an experiment).
+    """
+    if not run_name:
         return None
-    return (Path(tracking_uri[len(prefix) :]).parent / "mlartifacts").resolve().as_uri()
+    key = "stage_key" if "stage_key" in tags else PARENT_TAG
+    running = client.search_runs(
+        [experiment_id], "attributes.status = 'RUNNING'", order_by=["attributes.start_time ASC"]
+    )
+    dead = [
+        run
+        for run in running
+        if run.info.run_name == run_name and run.data.tags.get(key) == tags.get(key) and _owner_gone(run.data.tags)
+    ]
+    closed = {run.info.run_id for run in dead}
+    for run in running:  # oldest first, so a parent is closed before the runs under it
+        if run.data.tags.get(PARENT_TAG) in closed and _owner_gone(run.data.tags):
+            closed.add(run.info.run_id)
+    for run_id in closed:
+        client.set_terminated(run_id, "KILLED")
+    return dead[-1].info.run_id if dead else None
+
+
+def _create_run(client, experiment_id: str, run_name: str | None, tags: Mapping[str, Any]) -> str:
+    """A new run owned by this process, linked to the dead run of the same stage it replaces."""
+    tags = {k: str(v) for k, v in tags.items()}
+    previous = _close_dead_runs(client, experiment_id, run_name, tags)
+    tags.update(_owner_tags())
+    if previous:
+        tags[PREVIOUS_TAG] = previous
+    return client.create_run(experiment_id, tags=tags, run_name=run_name).info.run_id
 
 
 def ensure_experiment(tracking_uri: str, name: str) -> str:
-    """Create the database (schema migration in this process) and the experiment; return its id."""
-    from mlflow.tracking import MlflowClient
-
-    client = MlflowClient(tracking_uri)
+    """Create the database (see :func:`prepare_tracking_store`) and the experiment; return its id."""
+    client = _client(tracking_uri)
     experiment = client.get_experiment_by_name(name)
     if experiment is not None:
         return experiment.experiment_id
@@ -120,12 +240,10 @@ class MlflowTracker:
     """One MLflow run. Create with :meth:`start` (a new run) or :meth:`attach` (an existing run id)."""
 
     def __init__(self, tracking_uri: str, experiment_id: str, run_id: str):
-        from mlflow.tracking import MlflowClient
-
         self.tracking_uri = tracking_uri
         self.experiment_id = experiment_id
         self.run_id = run_id
-        self.client = MlflowClient(tracking_uri)
+        self.client = _client(tracking_uri)
 
     @classmethod
     def start(
@@ -136,20 +254,16 @@ class MlflowTracker:
         tags: Mapping[str, Any] | None = None,
         parent_run_id: str | None = None,
     ) -> MlflowTracker:
-        from mlflow.tracking import MlflowClient
-
         experiment_id = ensure_experiment(tracking_uri, experiment_name)
-        all_tags = {k: str(v) for k, v in (tags or {}).items()}
+        all_tags = dict(tags or {})
         if parent_run_id:
-            all_tags["mlflow.parentRunId"] = parent_run_id
-        run = MlflowClient(tracking_uri).create_run(experiment_id, tags=all_tags, run_name=run_name)
-        return cls(tracking_uri, experiment_id, run.info.run_id)
+            all_tags[PARENT_TAG] = parent_run_id
+        run_id = _create_run(_client(tracking_uri), experiment_id, run_name, all_tags)
+        return cls(tracking_uri, experiment_id, run_id)
 
     @classmethod
     def attach(cls, tracking_uri: str, run_id: str) -> MlflowTracker:
-        from mlflow.tracking import MlflowClient
-
-        run = MlflowClient(tracking_uri).get_run(run_id)
+        run = _client(tracking_uri).get_run(run_id)
         return cls(tracking_uri, run.info.experiment_id, run_id)
 
     def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
@@ -205,13 +319,9 @@ class MlflowTracker:
 
     @contextlib.contextmanager
     def child(self, run_name: str, tags: Mapping[str, Any] | None = None) -> Iterator[MlflowTracker]:
-        """A nested run under this one, FINISHED on success and FAILED (with the error) on exception."""
-        run = self.client.create_run(
-            self.experiment_id,
-            tags={**{k: str(v) for k, v in (tags or {}).items()}, "mlflow.parentRunId": self.run_id},
-            run_name=run_name,
-        )
-        child = MlflowTracker(self.tracking_uri, self.experiment_id, run.info.run_id)
+        """A nested run under this one, FINISHED on success, else closed by :meth:`fail`."""
+        run_id = _create_run(self.client, self.experiment_id, run_name, {**(tags or {}), PARENT_TAG: self.run_id})
+        child = MlflowTracker(self.tracking_uri, self.experiment_id, run_id)
         try:
             yield child
         except BaseException as err:
@@ -233,12 +343,13 @@ class MlflowTracker:
         self.client.set_terminated(self.run_id, status)
 
     def fail(self, error: BaseException) -> None:
+        """Close the run with ``error`` and its traceback: KILLED after Ctrl+C or SIGTERM, else FAILED."""
         text = "".join(traceback.format_exception(error))
         try:
             self.set_tags({"error": f"{type(error).__name__}: {error}"[:5000]})
             self.log_text(text, "error.txt")
         finally:
-            self.client.set_terminated(self.run_id, "FAILED")
+            self.client.set_terminated(self.run_id, "KILLED" if interrupted(error) else "FAILED")
 
 
 def _run_preserving_logger_class():
