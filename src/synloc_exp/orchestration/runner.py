@@ -15,7 +15,9 @@ from omegaconf import DictConfig, OmegaConf
 
 from synloc_exp.io import atomic_write
 from synloc_exp.orchestration.config import flatten
+from synloc_exp.orchestration.specs import prepare_data
 from synloc_exp.orchestration.tracking import MlflowTracker, NullTracker, git_commit
+from synloc_exp.orchestration.validation import validate_config
 from synloc_exp.training.trainer import seed_all
 
 log = logging.getLogger(__name__)
@@ -91,6 +93,7 @@ def run_task(cfg: DictConfig, tracker=None) -> dict[str, float]:
 
 
 def _run_task(cfg: DictConfig, tracker) -> dict[str, float]:
+    validate_config(cfg)  # a bad value is named before any run opens or any model trains
     fn = resolve_task(cfg.task.fn)
     output_dir = Path(cfg.paths.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
@@ -99,6 +102,7 @@ def _run_task(cfg: DictConfig, tracker) -> dict[str, float]:
     try:
         tracker.log_params(flatten(cfg))
         tracker.log_artifact(save_resolved_config(cfg, output_dir))
+        prepare_data(cfg)  # every split the task will read, generated or checked before any work
         metrics = fn(cfg, tracker) or {}
         tracker.log_metrics(metrics)
     except BaseException as err:

@@ -1,0 +1,236 @@
+"""The composed config checked before any work: every bad key at once, named by its dotted key.
+
+Hydra composes whatever it is given (the config groups are plain yaml, not structured configs), so a bad value
+surfaces only where it is used: ``tiling.delta=-5`` in BAAT after both models trained, ``seed=abc`` as a string
+formatting error, ``detector.epochs=abc`` inside Lightning. :data:`RULES` states what each key allows, once;
+:func:`validate_config` raises one :class:`ConfigError` listing every key that breaks its rule, e.g.
+``config key 'tiling.delta': expected a non-negative number, got -5``. A key missing from the config (a task
+without that group) is not checked. The choices are the constants of the code that reads the key.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, fields
+from typing import Any, get_args
+
+from lightning.fabric.plugins.precision.precision import _PRECISION_INPUT
+from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf.errors import MissingMandatoryValue
+
+from synloc_exp.inference.localizer import POSITIONS, SCORE_MODES, STRATEGIES, TilingSettings
+from synloc_exp.models.rtmpose import STAGE_OF_STRIDE
+from synloc_exp.models.simcc import DECODE_MODES
+from synloc_exp.tiling import MERGE_METHODS, MERGE_METRICS
+from synloc_exp.training.detector.data import DOMAINS
+
+# Every value ``Trainer(precision=...)`` accepts (ints, strings and the legacy aliases), from Lightning itself.
+PRECISIONS = tuple(value for literal in get_args(_PRECISION_INPUT) for value in get_args(literal))
+
+
+class ConfigError(ValueError):
+    """A composed config that cannot run; ``problems`` holds one line per bad key (the message joins them)."""
+
+    def __init__(self, problems: Sequence[str]):
+        self.problems = list(problems)
+        super().__init__("\n".join(self.problems))
+
+
+@dataclass(frozen=True)
+class Check:
+    """What a value must be: ``accepts(value)`` on the resolved plain value, ``expected`` for the message."""
+
+    expected: str
+    accepts: Callable[[Any], bool]
+
+    def __or__(self, other: Check) -> Check:
+        return Check(f"{self.expected} or {other.expected}", lambda v: self.accepts(v) or other.accepts(v))
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def integer(minimum: int | None = None, multiple_of: int | None = None) -> Check:
+    """An int (never a bool or a float) ``>= minimum``, a multiple of ``multiple_of``."""
+    expected = {None: "an int", 0: "a non-negative int", 1: "a positive int"}.get(minimum, f"an int >= {minimum}")
+    if multiple_of:
+        expected += f" multiple of {multiple_of}"
+    return Check(
+        expected,
+        lambda v: _is_int(v) and (minimum is None or v >= minimum) and (not multiple_of or v % multiple_of == 0),
+    )
+
+
+def number(low: float | None = None, high: float | None = None, low_open: bool = False, high_open: bool = False):
+    """A finite int or float in the interval from ``low`` to ``high`` (closed unless ``*_open``)."""
+    if high is not None:
+        expected = f"a number in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+    elif low == 0:
+        expected = "a positive number" if low_open else "a non-negative number"
+    else:
+        expected = "a number"
+
+    def accepts(v) -> bool:
+        if not _is_number(v):
+            return False
+        above = low is None or (v > low if low_open else v >= low)
+        below = high is None or (v < high if high_open else v <= high)
+        return above and below
+
+    return Check(expected, accepts)
+
+
+def one_of(choices: Sequence, ignore_case: bool = False) -> Check:
+    """One of ``choices``, of the same type (``16`` is not ``16.0``); strings case-blind with ``ignore_case``."""
+
+    def same(v, choice) -> bool:
+        if ignore_case and isinstance(v, str) and isinstance(choice, str):
+            return v.lower() == choice.lower()
+        return type(v) is type(choice) and v == choice
+
+    expected = repr(choices[0]) if len(choices) == 1 else "one of " + ", ".join(map(repr, choices))
+    return Check(expected, lambda v: any(same(v, choice) for choice in choices))
+
+
+def pair(each: Check) -> Check:
+    """A ``[width, height]`` list whose two values pass ``each``."""
+    return Check(
+        f"a [width, height] pair, each {each.expected}",
+        lambda v: isinstance(v, list | tuple) and len(v) == 2 and all(each.accepts(x) for x in v),
+    )
+
+
+def _torch_device(value) -> bool:
+    import torch
+
+    if not isinstance(value, str | int) or isinstance(value, bool):
+        return False
+    try:
+        torch.device(value)
+    except (RuntimeError, ValueError):
+        return False
+    return True
+
+
+NULL = Check("null", lambda v: v is None)
+BOOL = Check("true or false", lambda v: isinstance(v, bool))
+PROBABILITY = number(0, 1)
+RATIO = number(0, 1, high_open=True)
+POSITIVE_INT = integer(1)
+DEVICE = Check("a torch device ('cpu', 'cuda', 'cuda:1', ...)", _torch_device)
+
+# Dotted key -> what its value must be. Where code reads the key, the allowed values are that code's.
+RULES: dict[str, Check] = {
+    "seed": integer(),
+    # The SAHI grid (detector training crops and the sahi/baat windows): sahi_grid.
+    "grid.slice_size": POSITIVE_INT,
+    "grid.overlap": RATIO,
+    # TilingSettings and the tiling functions it drives.
+    "tiling.strategy": one_of(STRATEGIES),
+    "tiling.slice_size": POSITIVE_INT,
+    "tiling.overlap": RATIO,
+    "tiling.full_frame_pass": BOOL,
+    "tiling.coarse_score": PROBABILITY,
+    "tiling.steer_threshold": PROBABILITY | NULL,
+    "tiling.delta": number(0),  # BAAT's margin in pixels; a negative one can grow windows forever
+    "tiling.max_iter": integer(0),  # 0 rounds: BAAT keeps the SAHI grid
+    "tiling.merge_method": one_of(MERGE_METHODS, ignore_case=True),  # merge_detections lower-cases both
+    "tiling.merge_metric": one_of(MERGE_METRICS, ignore_case=True),
+    "tiling.merge_threshold": PROBABILITY,
+    "tiling.score_threshold": PROBABILITY,
+    "tiling.max_detections": POSITIVE_INT,
+    # The localizer around the tiling.
+    "pipeline.position": one_of(POSITIONS),
+    "pipeline.score_mode": one_of(SCORE_MODES),
+    "pipeline.frames_per_batch": POSITIVE_INT,
+    "pipeline.num_workers": integer(0),
+    "pipeline.detector_batch_size": POSITIVE_INT,
+    "pipeline.pose_batch_size": POSITIVE_INT,
+    "pipeline.device": DEVICE,
+    # The detector: its letterbox input must divide by the largest stride, 32.
+    "detector.train_domain": one_of(DOMAINS),
+    "detector.input_size": integer(1, multiple_of=32),
+    "detector.epochs": POSITIVE_INT,
+    "detector.batch_size": POSITIVE_INT,
+    "detector.trainer.max_epochs": POSITIVE_INT,
+    "detector.inference.nms_iou_threshold": PROBABILITY,
+    "detector.inference.max_detections": POSITIVE_INT,
+    # The pose model: RTMPose builds for sides that are multiples of 16 (mmpose ships multiples of 32).
+    "pose.input_size": pair(integer(1, multiple_of=16)),
+    "pose.sigma": pair(number(0, low_open=True)) | NULL,
+    "pose.num_threads": POSITIVE_INT | NULL,
+    "pose.net.feature_stride": one_of(sorted(STAGE_OF_STRIDE)),
+    "pose.inference.decode": one_of(DECODE_MODES),
+    "pose.inference.decode_beta": number(0, low_open=True),
+    "pose.data.batch_size": POSITIVE_INT,
+    "pose.trainer.max_epochs": POSITIVE_INT,
+    # Lightning and the data.
+    "trainer.precision": one_of(PRECISIONS),
+    "data.scale": one_of(["auto"]) | number(0, low_open=True),
+    "data.width": POSITIVE_INT,
+    "data.height": POSITIVE_INT,
+}
+
+# Nodes passed whole as keyword arguments: any other key would fail in the constructor, at run time.
+CLOSED_NODES: dict[str, tuple[str, ...]] = {
+    "tiling": tuple(f.name for f in fields(TilingSettings)),
+}
+
+_ABSENT = object()
+
+
+def _plain(value):
+    return OmegaConf.to_container(value, resolve=True) if isinstance(value, DictConfig | ListConfig) else value
+
+
+def _source(cfg: DictConfig, key: str) -> str:
+    """`` (${...})`` when ``key`` is an interpolation, so the message shows where its value came from."""
+    parent_key, _, leaf = key.rpartition(".")
+    # Only the message's decoration: a parent that fails to resolve is reported through the key itself.
+    with contextlib.suppress(Exception):
+        parent = OmegaConf.select(cfg, parent_key) if parent_key else cfg
+        if isinstance(parent, DictConfig) and OmegaConf.is_interpolation(parent, leaf):
+            return f" ({OmegaConf.to_container(parent, resolve=False)[leaf]})"
+    return ""
+
+
+def _problem(cfg: DictConfig, key: str, check: Check) -> str | None:
+    """The line describing what is wrong with ``key``, or None when it passes (or is absent)."""
+    try:
+        value = _plain(OmegaConf.select(cfg, key, default=_ABSENT, throw_on_missing=True))
+    except MissingMandatoryValue:
+        return f"config key '{key}': expected {check.expected}, got ??? (a mandatory value that was never set)"
+    except Exception as err:  # a resolver may raise anything: it becomes a line of the report
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        return f"config key '{key}'{_source(cfg, key)}: cannot be resolved ({reason})"
+    if value is _ABSENT or check.accepts(value):
+        return None
+    return f"config key '{key}'{_source(cfg, key)}: expected {check.expected}, got {value!r}"
+
+
+def config_problems(cfg: DictConfig) -> list[str]:
+    """One line per key of ``cfg`` that breaks :data:`RULES` or is unknown to a :data:`CLOSED_NODES` node."""
+    problems = [line for key, check in RULES.items() if (line := _problem(cfg, key, check)) is not None]
+    for node_key, allowed in CLOSED_NODES.items():
+        node = cfg.get(node_key) if isinstance(cfg, DictConfig) else None
+        if isinstance(node, DictConfig):
+            problems += [
+                f"config key '{node_key}.{key}': unknown key, expected one of {', '.join(allowed)}"
+                for key in node.keys()
+                if key not in allowed
+            ]
+    return problems
+
+
+def validate_config(cfg: DictConfig) -> None:
+    """Raise :class:`ConfigError` naming every bad key, its value and what it allows; None when all is well."""
+    problems = config_problems(cfg)
+    if problems:
+        raise ConfigError(problems)
