@@ -1,15 +1,20 @@
-"""mAP-LocSim invariants, the vectorized evaluator against the pycocotools port, the two pycocotools traps,
-input errors, box AP, the val-to-test protocol and the Codabench export."""
+"""mAP-LocSim invariants, the vectorized evaluator against the pycocotools port and (when a devkit venv
+exists) the devkit on random cases, crowds, the two pycocotools traps, input errors, box AP, the val-to-test
+protocol and the Codabench export."""
 
 from __future__ import annotations
 
 import json
 import math
+import os
+import re
+import subprocess
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from synloc_exp.evaluation import (
@@ -25,8 +30,12 @@ from synloc_exp.evaluation import (
     read_submission,
     val_score_threshold,
 )
+from synloc_exp.evaluation.locsim import DEVKIT_STATS_INDEX
 
 HYPOTHESIS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# The devkit's venv (numpy < 2: `make devkit-venv`) and the script that scores cases in it.
+DEVKIT_PYTHON = Path(os.environ.get("SYNLOC_DEVKIT_PYTHON", "/tmp/venv-devkit/bin/python"))
+DEVKIT_SCORER = Path(__file__).resolve().parents[1] / "tools" / "make_locsim_fixtures.py"
 
 
 def scene(gt_xy: list[list[tuple[float, float]]], first_ann_id: int = 0) -> dict:
@@ -112,16 +121,27 @@ def test_shifting_every_prediction_sets_its_locsim(n, tau, angle, level):
 
 
 def random_case(rng: np.random.Generator, n_images: int, tie_scores: bool):
+    """People in 20 x 20 m (some frames empty), some of them crowds (up to three detections each) or outside
+    COCO's area range, some with the ``ignore`` field COCO does not read; detections near most, false
+    positives, scores tied or not."""
     people = [[tuple(p) for p in rng.uniform(0, 20, (rng.integers(0, 9), 2))] for _ in range(n_images)]
     gt = scene(people)
     for ann in gt["annotations"]:
-        if rng.random() < 0.15:
+        draw = rng.random()
+        if draw < 0.15:
             ann["area"] = -1.0  # outside COCO's "all" range: an ignored ground truth
+        elif draw < 0.3:
+            ann["iscrowd"] = 1
+        elif draw < 0.4:
+            ann |= {"iscrowd": 0, "ignore": 1}
+    crowd = {a["id"] for a in gt["annotations"] if a.get("iscrowd")}
     results = []
-    for image_id, ps in enumerate(people):
-        for p in ps:
+    for ann in gt["annotations"]:
+        for _ in range(rng.integers(0, 4) if ann["id"] in crowd else 1):
             if rng.random() < 0.8:
-                results.append(detection(image_id, np.add(p, rng.normal(0, rng.uniform(0.05, 1.2), 2)), 0))
+                xy = np.add(ann["position_on_pitch"], rng.normal(0, rng.uniform(0.05, 1.2), 2))
+                results.append(detection(ann["image_id"], xy, 0))
+    for image_id in range(n_images):
         for _ in range(rng.integers(0, 5)):
             results.append(detection(image_id, rng.uniform(0, 20, 2), 0))
     scores = (
@@ -152,11 +172,57 @@ def test_permuting_the_detections_changes_nothing(seed, n_images, tau):
     threshold=st.sampled_from([None, 0.0, 0.4, 0.95, 2.0]),
 )
 def test_vectorized_equals_the_pycocotools_port(seed, n_images, tau, ties, threshold):
-    """Random scenes, tied scores (the stable order decides), images with no GT or no detections, ignored GT."""
+    """Random scenes, tied scores (the stable order decides), images with no GT or no detections, ignored GT
+    and crowds."""
     gt, results = random_case(np.random.default_rng(seed), n_images, tie_scores=ties)
     fast = evaluate_locsim(gt, results, tau=tau, score_threshold=threshold)
     reference = evaluate_locsim(gt, results, tau=tau, score_threshold=threshold, backend="pycocotools")
     assert_same(fast, reference)
+
+
+@pytest.mark.devkit
+@pytest.mark.skipif(not DEVKIT_PYTHON.exists(), reason=f"no devkit venv at {DEVKIT_PYTHON} (make devkit-venv)")
+def test_both_backends_equal_the_devkit_on_random_cases(tmp_path):
+    """The cases of the test above, scored by the devkit itself in its venv: all in one subprocess (its
+    imports take seconds), so hypothesis only draws them, and a failure names the drawn arguments."""
+    cases = []
+
+    @settings(max_examples=25, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(
+        seed=st.integers(0, 2**31 - 1),
+        n_images=st.integers(1, 6),
+        tau=st.sampled_from([1.0, 5.0]),
+        ties=st.booleans(),
+        threshold=st.sampled_from([None, 0.0, 0.4, 0.95, 2.0]),
+    )
+    def draw(seed, n_images, tau, ties, threshold):
+        gt, results = random_case(np.random.default_rng(seed), n_images, tie_scores=ties)
+        assume(gt["annotations"] or results)  # nothing evaluated: the devkit divides by zero
+        drawn = {"seed": seed, "n_images": n_images, "tau": tau, "ties": ties, "threshold": threshold}
+        cases.append({"gt": gt, "results": results, "tau": tau, "score_threshold": threshold, "drawn": drawn})
+
+    draw()
+    path = tmp_path / "cases.json"
+    path.write_text(json.dumps(cases))
+    run = subprocess.run(
+        [str(DEVKIT_PYTHON), str(DEVKIT_SCORER), "--score-cases", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stderr
+    devkit = json.loads(run.stdout.strip().splitlines()[-1])
+    assert len(devkit) == len(cases) >= 20
+    assert any(a.get("iscrowd") for c in cases for a in c["gt"]["annotations"])
+    for case, stats in zip(cases, devkit, strict=True):
+        for backend in ("vectorized", "pycocotools"):
+            ours = evaluate_locsim(
+                case["gt"], case["results"], tau=case["tau"], score_threshold=case["score_threshold"], backend=backend
+            )
+            for key, i in DEVKIT_STATS_INDEX.items():
+                np.testing.assert_allclose(
+                    ours[key], stats[i], rtol=0, atol=1e-12, equal_nan=True, err_msg=f"{key} {backend} {case['drawn']}"
+                )
 
 
 def test_ties_in_locsim_go_to_the_last_ground_truth_as_in_coco():
@@ -177,6 +243,45 @@ def test_only_the_100_best_detections_of_an_image_count():
     assert evaluate_locsim(gt, decoys + [hit])["recall"] == 0.0
     assert evaluate_locsim(gt, decoys + [hit])["num_detections"] == 100
     assert evaluate_locsim(gt, decoys[:99] + [hit])["ar_locsim"] == 1.0
+
+
+# ---- crowds and ignored ground truth (as xtcocotools' COCOeval treats them) --------------------------------
+@pytest.mark.parametrize("backend", ["vectorized", "pycocotools"])
+def test_a_crowd_absorbs_detections_that_are_neither_true_nor_false_positives(backend):
+    gt = scene([[(0.0, 0.0), (10.0, 0.0)]])
+    gt["annotations"][1]["iscrowd"] = 1
+    person = detection(0, (0.0, 0.0), 0.9)
+    on_crowd = [detection(0, (10.0 + dx, 0.0), s) for dx, s in ((0.0, 0.8), (0.1, 0.7), (-0.1, 0.6))]
+    stats = evaluate_locsim(gt, [person, *on_crowd], score_threshold=0.5, backend=backend)
+    assert stats["map_locsim"] == pytest.approx(1.0) and stats["precision"] == pytest.approx(1.0)
+    # Frame accuracy counts the crowd as one person and every detection matched to it: 4 != 2.
+    assert stats["frame_accuracy"] == 0.0
+    assert evaluate_locsim(gt, [person, on_crowd[0]], score_threshold=0.5, backend=backend)["frame_accuracy"] == 1.0
+    assert evaluate_locsim(gt, [person], score_threshold=0.5, backend=backend)["frame_accuracy"] == 0.0
+    assert match_locsim(gt, [person, *on_crowd], keep_ignored=True)[1].tolist() == [0, 1, 1, 1]
+
+
+def test_a_detection_goes_to_a_person_before_a_closer_crowd():
+    """COCO sorts ignored ground truth last and stops at it once a regular one matched."""
+    gt = scene([[(0.0, 0.0), (1.0, 0.0)]])
+    gt["annotations"][1]["iscrowd"] = 1
+    between = [detection(0, (0.7, 0.0), 0.9)]  # LocSim at tau 5: 0.943 to the person, 0.989 to the crowd
+    assert match_locsim(gt, between, tau=5.0, locsim_threshold=0.9, keep_ignored=True)[1].tolist() == [0]
+    assert match_locsim(gt, between, tau=5.0, locsim_threshold=0.95, keep_ignored=True)[1].tolist() == [1]
+    for backend in ("vectorized", "pycocotools"):
+        # Matched to the person at the thresholds up to 0.9 (9 of 10), to the crowd (ignored) at 0.95.
+        assert evaluate_locsim(gt, between, tau=5.0, backend=backend)["map_locsim"] == pytest.approx(0.9)
+
+
+@pytest.mark.parametrize("backend", ["vectorized", "pycocotools"])
+def test_the_ignore_field_is_not_read(backend):
+    """xtcocotools' ``_prepare`` overwrites ``ignore`` with ``iscrowd``: a person marked ``ignore: 1`` counts."""
+    gt = scene([[(0.0, 0.0), (5.0, 0.0)]])
+    results = [detection(0, (0.0, 0.0), 0.9)]
+    marked = scene([[(0.0, 0.0), (5.0, 0.0)]])
+    marked["annotations"][1] |= {"ignore": 1, "iscrowd": 0}
+    assert_same(evaluate_locsim(marked, results, backend=backend), evaluate_locsim(gt, results, backend=backend))
+    assert evaluate_locsim(marked, results, backend=backend)["ar_locsim"] == pytest.approx(0.5)
 
 
 # ---- the two pycocotools traps ---------------------------------------------------------------------------
@@ -227,6 +332,20 @@ def test_a_bad_result_field_is_named_with_its_index(entry, field):
     results = [detection(0, (0, 0), 0.5), detection(0, (1, 1), 0.4) | entry]
     with pytest.raises(EvaluationInputError, match=rf"results\[1\].*'{field}'"):
         evaluate_locsim(gt, results)
+
+
+@pytest.mark.parametrize("value", [2, -1, "1", True, 1.0, None])
+def test_iscrowd_must_be_0_or_1(value):
+    gt = scene([[(0.0, 0.0), (1.0, 1.0)]], first_ann_id=40)
+    gt["annotations"][1]["iscrowd"] = value
+    message = (
+        rf"annotations\[1\] \(id 41\): field 'iscrowd': expected 0 or 1 \(missing: 0\), got {re.escape(repr(value))}"
+    )
+    for backend in ("vectorized", "pycocotools"):
+        with pytest.raises(EvaluationInputError, match=message):
+            evaluate_locsim(gt, [detection(0, (0, 0), 0.5)], backend=backend)
+    with pytest.raises(EvaluationInputError, match=message):
+        evaluate_boxes(gt, [{"image_id": 0, "category_id": 1, "score": 0.5, "bbox": [1.0, 1.0, 10.0, 20.0]}])
 
 
 def test_keypoint_mode_needs_the_keypoint(tmp_path):

@@ -9,7 +9,9 @@ two traps that give wrong numbers without any error:
    devkit's frame accuracy counts ``dtMatches > -1``: here it counts ``dtMatches > 0``.
 
 The LocSim port is the loop-based reference the vectorized :func:`~synloc_exp.evaluation.evaluate_locsim`
-is tested against (``backend="pycocotools"``).
+is tested against (``backend="pycocotools"``). Crowd and ignored ground truth need nothing of their own:
+pycocotools' ``_prepare`` and ``evaluateImg`` treat them as xtcocotools' do (``ignore = iscrowd``, crowds
+sorted last and matched again, a detection on an ignored ground truth ignored).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from synloc_exp.evaluation.inputs import (
     annotation_where,
     box_column,
     check_image_ids,
+    crowd_column,
     gt_image_ids,
     integer_column,
     load_gt,
@@ -138,6 +141,7 @@ def evaluate_locsim_pycocotools(
 ) -> dict[str, float]:
     """mAP-LocSim with pycocotools' loops; same keys and numbers as the vectorized evaluator."""
     ids = gt_image_ids(gt, gt_source)
+    crowd_column(gt["annotations"], gt_source)
     result_ids = check_image_ids(results, ids, results_source, gt_source)
     integer_column(results, "category_id", results_source, "an integer category id", result_where)
     numeric_column(results, "score", None, results_source, "a finite number", result_where)
@@ -175,7 +179,8 @@ def evaluate_locsim_pycocotools(
 
 def check_box_inputs(gt, results) -> tuple[GroundTruth, Results]:
     """Load and validate what box AP reads: every result's ``image_id`` (an image of the ground truth),
-    ``category_id``, ``score`` and ``bbox`` (finite, w, h >= 0); every annotation's ``bbox`` and ``area``."""
+    ``category_id``, ``score`` and ``bbox`` (finite, w, h >= 0); every annotation's ``bbox``, ``area`` and
+    ``iscrowd`` (0 or 1, missing: 0)."""
     gt, results = load_gt(gt), load_results(results)
     (gt_data, gt_source), (items, source) = gt, results
     check_image_ids(items, gt_image_ids(gt_data, gt_source), source, gt_source)
@@ -186,6 +191,7 @@ def check_box_inputs(gt, results) -> tuple[GroundTruth, Results]:
     expected = "[x, y, w, h] of 4 finite numbers (box AP needs the ground-truth boxes)"
     numeric_column(anns, "bbox", 4, gt_source, expected, annotation_where)
     numeric_column(anns, "area", None, gt_source, "a finite number (box AP needs the areas)", annotation_where)
+    crowd_column(anns, gt_source)
     return gt, results
 
 

@@ -207,6 +207,21 @@ def integer_column(items: Sequence[Mapping], field: str, source: str, expected: 
     raise AssertionError("unreachable: a column failed as a whole but no entry did")
 
 
+CROWD_EXPECTED = "0 or 1 (missing: 0)"
+
+
+def crowd_column(items: Sequence[Mapping], source: str, where: Where = annotation_where) -> np.ndarray:
+    """(N,) bool ``iscrowd`` of annotations: the integer 0 or 1, a missing field 0 (the release has none)."""
+    values = [item.get("iscrowd", 0) for item in items]
+    if all(map(_is_int_type, set(map(type, values)))) and set(values) <= {0, 1}:
+        return np.fromiter(values, np.int64, len(values)).astype(bool)
+    for index, item in enumerate(items):
+        value = item.get("iscrowd", 0)
+        if not _is_int_type(type(value)) or value not in (0, 1):
+            raise field_error(source, where(index, item), item, "iscrowd", CROWD_EXPECTED)
+    raise AssertionError("unreachable: a column failed as a whole but no entry did")
+
+
 def gt_image_ids(gt: Mapping, source: str) -> np.ndarray:
     """(I,) int64 ids of ``gt["images"]`` in file order: integers, unique (as the data layer requires)."""
     ids = integer_column(gt["images"], "id", source, "an integer", image_where)

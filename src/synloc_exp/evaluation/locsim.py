@@ -8,6 +8,10 @@ reproduces it number for number without its per-image Python loops:
 - greedy matching runs for all images and all ten LocSim thresholds at once, one detection rank at a time;
   each detection takes, among the still unmatched ground truths with LocSim >= threshold, the one with the
   highest LocSim, the *last* one on ties (COCO's loop replaces its best match on ``>=``);
+- ignored ground truths (``iscrowd: 1``, or an area outside COCO's "all" range) are matched only when no
+  regular one is eligible, and a detection matched to one is ignored (neither a true nor a false positive);
+  a crowd stays available after a match, so it may absorb several detections. As in COCO, an ``ignore``
+  field is not read (``_prepare`` overwrites it with ``iscrowd``);
 - precision/recall/score arrays over the 101 recall points follow COCO's ``accumulate``, and the threshold,
   precision, recall, F1 and frame accuracy follow the devkit's ``summarize_locsim``.
 
@@ -31,6 +35,7 @@ from synloc_exp.evaluation.inputs import (
     box_column,
     calibration,
     check_image_ids,
+    crowd_column,
     field_error,
     gt_image_ids,
     integer_column,
@@ -150,7 +155,8 @@ class Prepared:
     image_ids: np.ndarray  # (I,) int64
     gt_image: np.ndarray  # (G,) int64
     gt_xy: np.ndarray  # (G, 2) float64
-    gt_ignore: np.ndarray  # (G,) bool
+    gt_ignore: np.ndarray  # (G,) bool: crowd, or the area outside COCO's "all" range
+    gt_crowd: np.ndarray  # (G,) bool: may be matched by several detections
     gt_index: np.ndarray  # (G,) index into gt["annotations"]
     dt_image: np.ndarray  # (D,) int64
     dt_score: np.ndarray  # (D,) float64
@@ -262,12 +268,7 @@ def prepare(
     if len(unknown):
         j = int(unknown[0])
         raise field_error(gt_source, ann_where(j, gt_items[j]), gt_items[j], "image_id", expected_image)
-    crowd = [j for j, a in enumerate(gt_items) if a.get("iscrowd", 0)]
-    if crowd:
-        j = crowd[0]
-        raise field_error(
-            gt_source, ann_where(j, gt_items[j]), gt_items[j], "iscrowd", "0 (crowd annotations are not part of SynLoc)"
-        )
+    gt_crowd = crowd_column(gt_items, gt_source, ann_where)
     gt_xy = numeric_column(gt_items, "position_on_pitch", 2, gt_source, "[x, y] in metres", ann_where)
     gt_area = _gt_areas(gt_items, gt_source, ann_where)
     order = _stable_group_order(gt_image)
@@ -318,7 +319,8 @@ def prepare(
         image_ids=image_ids,
         gt_image=gt_image[order],
         gt_xy=gt_xy[order],
-        gt_ignore=_outside(gt_area, AREA_ALL)[order],
+        gt_ignore=(gt_crowd | _outside(gt_area, AREA_ALL))[order],
+        gt_crowd=gt_crowd[order],
         gt_index=gt_all_index[order],
         dt_image=dt_image,
         dt_score=score,
@@ -388,7 +390,8 @@ def greedy_match(
 
     COCO's greedy matching, vectorized over images and thresholds: detections take turns by score rank;
     each takes the unmatched ground truth of highest LocSim >= threshold (the last one on ties, as COCO's
-    ``>=`` update does), non-ignored ground truths before ignored ones.
+    ``>=`` update does), non-ignored ground truths before ignored ones; a crowd stays unmatched (COCO's
+    ``gtm >= 0 and not iscrowd`` skip), so several detections may take it.
     """
     thresholds = np.minimum(np.asarray(thresholds, dtype=np.float64), 1 - 1e-10)
     n_images = len(prep.image_ids)
@@ -425,6 +428,8 @@ def _match_chunk(prep, tau, thresholds, sel, gs, gc, ds, dc, out) -> None:
     sim = np.where(g_valid[:, None, :], locsim(dist2, tau), -np.inf)  # (B, D, G)
     ignored = prep.gt_ignore[gi] & g_valid  # (B, G)
     any_ignored = bool(ignored.any())
+    # Only non-crowd ground truths are used up by a match.
+    consumable = ~(prep.gt_crowd[gi] & g_valid) if bool(prep.gt_crowd.any()) else None
     n_b = len(sel)
     taken = np.zeros((n_b, len(thresholds), g_w), dtype=bool)
     thr = thresholds[None, :, None]
@@ -440,7 +445,7 @@ def _match_chunk(prep, tau, thresholds, sel, gs, gc, ds, dc, out) -> None:
         candidate = np.where(eligible, s, -np.inf)
         pick = g_w - 1 - np.argmax(candidate[..., ::-1], axis=-1)  # (B, T): last index of the maximum
         ok = eligible.any(-1) & d_valid[:, d, None]
-        taken[rows, cols, pick] |= ok
+        taken[rows, cols, pick] |= ok if consumable is None else ok & consumable[rows, pick]
         global_gt = gi[rows, pick]
         active = np.flatnonzero(d_valid[:, d])
         out[:, di[active, d]] = np.where(ok[active], global_gt[active], -1).T
@@ -550,7 +555,8 @@ def prepared_statistics(prep: Prepared, tau: float, score_threshold: float | Non
 
     def frame_accuracy(threshold: float) -> float:
         # The devkit counts, per image with ground truth or detections, the matched detections scoring
-        # above the threshold, and calls the frame right when that equals the number of ground truths.
+        # above the threshold, and calls the frame right when that equals the number of ground truths; both
+        # counts include the ignored ones (a crowd counts once, however many detections it absorbed).
         hits = np.bincount(prep.dt_image[matched[at50] & (prep.dt_score > threshold)], minlength=n_images)
         total = int(evaluated.sum())
         return float(((hits == gt_count) & evaluated).sum() / total) if total else float("nan")
@@ -601,15 +607,20 @@ def match_locsim(
     tau: float = 1.0,
     locsim_threshold: float = 0.5,
     position_from_keypoint_index: int | None = None,
+    keep_ignored: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The metric's matching at one LocSim threshold: ``(result_index (M,), annotation_index (M,))``.
 
     Indices refer to the results list and to ``gt["annotations"]``; only the 100 best-scoring detections of
-    each image take part, as in the metric.
+    each image take part, as in the metric. Matches to ignored ground truths (crowds, areas outside the range),
+    which the metric counts neither as hits nor as misses, are left out unless ``keep_ignored`` (then a crowd
+    may appear several times); without them every annotation appears at most once.
     """
     prep = prepare_inputs(gt, results, position_from_keypoint_index=position_from_keypoint_index)
     match = greedy_match(prep, tau, np.asarray([locsim_threshold]))[0]
     hit = match >= 0
+    if not keep_ignored:
+        hit[hit] = ~prep.gt_ignore[match[hit]]
     return prep.dt_index[hit], prep.gt_index[match[hit]]
 
 
