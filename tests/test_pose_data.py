@@ -298,8 +298,7 @@ def test_train_pose_resumes_from_last_checkpoint(fake_root, tmp_path, caplog):
         train_model(_stage_cfg(fake_root, tmp_path, 2), "pose", out, NullTracker())
     assert any(f"resuming pose training from {last}" in m for m in caplog.messages)
     resumed = torch.load(last, map_location="cpu", weights_only=True)
-    # Both epochs done, 3 steps each. (Lightning saves last.ckpt either at the last epoch's end, "epoch" 1,
-    # or again once the fit loop has counted it complete, "epoch" 2, depending on timing.)
+    # Both epochs done, 3 steps each: last.ckpt is written at the end of every epoch.
     assert resumed["loops"]["fit_loop"]["epoch_progress"]["current"]["processed"] == 2
     assert resumed["global_step"] == 6
     # Rerunning a finished training trains nothing and returns its checkpoint.

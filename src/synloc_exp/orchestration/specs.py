@@ -99,6 +99,8 @@ def prepare_data(cfg: DictConfig) -> Path | None:
 
 def task_reads_no_data(cfg: DictConfig) -> bool:
     task = cfg.task
+    if "data" not in cfg:  # a config built by hand (a notebook, a test) that names no data
+        return True
     return task.name == "convert_scenes" or (task.name == "evaluate" and task.get("gt") is not None)
 
 

@@ -3,6 +3,11 @@
 A stage's config node (``cfg.detector``, ``cfg.pose``) carries its Trainer overrides, checkpoint monitor and an
 optional thread count; this module merges them over the top-level ``trainer`` node, builds a Trainer whose
 checkpoints are written atomically, and fits resuming from ``last.ckpt``.
+
+Resuming equals not stopping: ``last.ckpt`` is written at the end of every epoch, validated or not, and at
+the batch where SIGINT or SIGTERM stopped the training, never inside a step; with it go the random states
+(:class:`TrainingRandomState`) and the position of the training loader (:mod:`synloc_exp.training.sampling`),
+so a resumed stage trains on to the weights of an uninterrupted one. A finished stage is not trained again.
 """
 
 from __future__ import annotations
@@ -10,15 +15,19 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import random
+import signal
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import lightning as L
+import numpy as np
 import torch
 from hydra.utils import instantiate
-from lightning.pytorch.callbacks import ModelCheckpoint, OnExceptionCheckpoint
+from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 from omegaconf import DictConfig, OmegaConf
 
@@ -36,27 +45,116 @@ class AtomicCheckpointIO(TorchCheckpointIO):
             torch.save(checkpoint, tmp)
 
 
-class InterruptCheckpoint(OnExceptionCheckpoint):
-    """Saves ``last.ckpt`` when training stops on an exception (Ctrl-C, a crash) and, unlike Lightning's
-    ``OnExceptionCheckpoint``, does not delete that file when a later run finishes cleanly."""
+class TrainingInterrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped the training between two batches (a KeyboardInterrupt, as the run tracker and
+    Lightning, which then exits with status 1, treat Ctrl-C)."""
+
+
+class InterruptCheckpoint(L.Callback):
+    """On SIGINT or SIGTERM during training, finishes the batch in progress, saves ``last.ckpt`` and stops with
+    :class:`TrainingInterrupted`.
+
+    A second signal stops at once, as does any other exception, and then nothing is saved: a state caught
+    inside a step (weights stepped, EMA or schedule not yet) cannot be resumed exactly, so ``last.ckpt`` stays
+    the end of the last epoch. Nor is anything saved when no batch of the current epoch has run: the end of
+    the last epoch is that state. Under DDP rank 0's signal decides, so every rank stops at the same batch.
+    """
 
     def __init__(self, dirpath: str | os.PathLike) -> None:
-        super().__init__(dirpath=dirpath, filename="last")
+        self.path = Path(dirpath) / "last.ckpt"
+        self.received: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def _request_stop(self, signum: int, frame) -> None:
+        if self.received is not None:
+            raise KeyboardInterrupt
+        self.received = signum
+        log.warning("%s: stopping after this batch (again to stop at once)", signal.Signals(signum).name)
+
+    def _restore_handlers(self) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous = {}
+
+    def _stop_if_requested(self, trainer: L.Trainer) -> None:
+        received = trainer.strategy.broadcast(self.received)
+        if received is not None:
+            raise TrainingInterrupted(f"training stopped by {signal.Signals(received).name}")
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        # Here, after Lightning has set its own SIGTERM handler (restored with the others at its teardown).
+        self.received = None
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def on_train_batch_start(self, trainer: L.Trainer, pl_module: L.LightningModule, batch, batch_idx: int) -> None:
+        self._stop_if_requested(trainer)
+
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._restore_handlers()
+        self._stop_if_requested(trainer)
+
+    def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
+        self._restore_handlers()
+        if not isinstance(exception, TrainingInterrupted):
+            log.warning("training stopped by %s: it resumes from the end of its last epoch", type(exception).__name__)
+        elif trainer.fit_loop.epoch_loop.batch_progress.current.processed:
+            trainer.save_checkpoint(self.path)
 
     def teardown(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
-        return None
+        self._restore_handlers()
+
+
+def _random_states() -> dict[str, Any]:
+    """The global generators' states in types a ``weights_only`` checkpoint load accepts."""
+    name, keys, position, has_gauss, gauss = np.random.get_state()  # noqa: NPY002 - the legacy global state
+    states = {
+        "torch": torch.get_rng_state(),
+        "numpy": [name, keys.tolist(), position, has_gauss, gauss],
+        "python": random.getstate(),
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        states["torch.cuda"] = torch.cuda.get_rng_state_all()
+    return states
+
+
+def _set_random_states(states: dict[str, Any]) -> None:
+    torch.set_rng_state(states["torch"])
+    name, keys, position, has_gauss, gauss = states["numpy"]
+    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), position, has_gauss, gauss))  # noqa: NPY002
+    random.setstate(tuple(states["python"]))
+    if len(states.get("torch.cuda", ())) == torch.cuda.device_count() > 0:  # the same GPUs
+        torch.cuda.set_rng_state_all(states["torch.cuda"])
+
+
+class TrainingRandomState(L.Callback):
+    """Saves the global random generators' states (torch, numpy, Python) in checkpoints and restores them when
+    training resumes, so that anything drawing from them during training (dropout, a user's augmentation)
+    draws in a resumed run what it drew in an uninterrupted one. The training loaders draw from their own
+    (:mod:`synloc_exp.training.sampling`)."""
+
+    def __init__(self) -> None:
+        self._loaded: dict[str, Any] | None = None
+
+    def state_dict(self) -> dict[str, Any]:
+        return _random_states()
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self._loaded = state_dict
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        # Here, after Lightning has made the first training iterator and run the sanity check.
+        if self._loaded is not None:
+            _set_random_states(self._loaded)
+            self._loaded = None
 
 
 def seed_all(seed: int) -> None:
-    """Seed Python, numpy and torch, and tell Lightning (data-loader workers derive their seeds from it).
+    """Seed Python, numpy and torch, and leave the seed in ``PL_GLOBAL_SEED``, where Lightning and the training
+    loaders (:func:`synloc_exp.training.sampling.global_seed`) read it.
 
     Lightning's own ``seed_everything`` would import all of Lightning in tasks that never train.
     """
-    import random
-
-    import numpy as np
-    import torch
-
     os.environ["PL_GLOBAL_SEED"] = str(seed)
     os.environ["PL_SEED_WORKERS"] = "1"
     random.seed(seed)
@@ -94,9 +192,10 @@ def trainer_config(cfg: DictConfig, stage: DictConfig) -> DictConfig:
 def build_trainer(
     cfg: DictConfig, stage: DictConfig, out_dir: Path, tracker, checkpoint_dir: Path | None = None
 ) -> L.Trainer:
-    """The stage's Trainer logging into the tracker's run; with ``checkpoint_dir``, keeps ``best.ckpt`` by the
-    stage's ``monitor`` / ``monitor_mode``, ``last.ckpt`` every epoch and on an interruption."""
-    callbacks = []
+    """The stage's Trainer logging into the tracker's run, its checkpoints holding the random states; with
+    ``checkpoint_dir``, keeps ``best.ckpt`` by the stage's ``monitor`` / ``monitor_mode`` and ``last.ckpt``, the
+    resumable state, at every epoch end and on SIGINT / SIGTERM."""
+    callbacks: list[L.Callback] = [TrainingRandomState()]
     if checkpoint_dir is not None:
         callbacks += [
             ModelCheckpoint(
@@ -104,8 +203,11 @@ def build_trainer(
                 filename="best",
                 monitor=stage.monitor,
                 mode=stage.monitor_mode,
-                save_last=True,
                 enable_version_counter=False,
+            ),
+            # Every epoch, validated or not (with save_last, Lightning writes last.ckpt only beside a best).
+            ModelCheckpoint(
+                dirpath=checkpoint_dir, filename="last", save_on_train_epoch_end=True, enable_version_counter=False
             ),
             InterruptCheckpoint(checkpoint_dir),
         ]
@@ -118,6 +220,15 @@ def build_trainer(
         plugins=[AtomicCheckpointIO()],
         enable_checkpointing=checkpoint_dir is not None,
     )
+
+
+def training_finished(checkpoint: Path, trainer: L.Trainer) -> bool:
+    """Whether ``checkpoint`` ends the training ``trainer`` would run (its ``max_epochs`` or ``max_steps``)."""
+    state = torch.load(checkpoint, map_location="cpu", weights_only=True, mmap=True)
+    epochs = state["loops"]["fit_loop"]["epoch_progress"]["current"]["processed"]
+    steps_done = trainer.max_steps != -1 and state["global_step"] >= trainer.max_steps
+    epochs_done = trainer.max_epochs not in (None, -1) and epochs >= trainer.max_epochs
+    return steps_done or epochs_done
 
 
 def evaluate_checkpoint(
@@ -151,18 +262,21 @@ def evaluate_checkpoint(
 
 
 def fit_resuming(cfg: DictConfig, stage: DictConfig, name: str, module, datamodule, out_dir: Path, tracker) -> Path:
-    """Fit ``module`` under the stage's Trainer, resuming from ``out_dir/checkpoints/last.ckpt`` when it exists
-    (a finished run returns at once); logs ``<name>/train_wall_s``; returns the best checkpoint (else last)."""
+    """Fit ``module`` under the stage's Trainer, resuming from ``out_dir/checkpoints/last.ckpt`` when it exists;
+    a finished training returns at once and trains nothing. Logs ``<name>/train_wall_s``; returns the best
+    checkpoint (else the last)."""
     checkpoint_dir = Path(out_dir) / "checkpoints"
     trainer = build_trainer(cfg, stage, Path(out_dir), tracker, checkpoint_dir)
-    last = checkpoint_dir / "last.ckpt"
+    last, best = checkpoint_dir / "last.ckpt", checkpoint_dir / "best.ckpt"
     resume = last if last.is_file() else None
-    if resume:
-        log.info("resuming %s training from %s", name, resume)
-    t0 = time.perf_counter()
-    with torch_threads(stage.get("num_threads")):
-        trainer.fit(module, datamodule=datamodule, ckpt_path=str(resume) if resume else None)
-    if tracker is not None:
-        tracker.log_metrics({f"{name}/train_wall_s": time.perf_counter() - t0})
-    best = checkpoint_dir / "best.ckpt"
+    if resume and training_finished(resume, trainer):
+        log.info("%s training in %s is finished: not training it again", name, out_dir)
+    else:
+        if resume:
+            log.info("resuming %s training from %s", name, resume)
+        t0 = time.perf_counter()
+        with torch_threads(stage.get("num_threads")):
+            trainer.fit(module, datamodule=datamodule, ckpt_path=str(resume) if resume else None)
+        if tracker is not None:
+            tracker.log_metrics({f"{name}/train_wall_s": time.perf_counter() - t0})
     return best if best.is_file() else last

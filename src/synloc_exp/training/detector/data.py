@@ -42,6 +42,7 @@ from synloc_exp.boxes import PAD_VALUE, resize_to_fit, xywh_to_xyxy
 from synloc_exp.data import SynLocDataset, dataset_fingerprint
 from synloc_exp.io import config_hash, read_json, write_json
 from synloc_exp.tiling import sahi_grid
+from synloc_exp.training.sampling import train_loader
 
 log = logging.getLogger(__name__)
 
@@ -256,7 +257,9 @@ class WindowDataset(Dataset):
     Augmentations (train only), suited to a static broadcast camera: mosaic of four samples around a random
     centre at native scale (``mosaic_prob``), random scale in ``scale_range`` with a random placement,
     horizontal flip (``flip_prob``) and HSV colour jitter (``hsv_gains`` for hue, saturation, value). No
-    rotation or shear: the camera and the pitch do not roll.
+    rotation or shear: the camera and the pitch do not roll. The augmentation draws come from the seed in
+    ``ds[(i, seed)]`` (what :class:`~synloc_exp.training.sampling.EpochSampler` yields), else from torch's
+    global generator.
     """
 
     def __init__(
@@ -354,11 +357,11 @@ class WindowDataset(Dataset):
             ignore = np.stack([s - ignore[:, 2], ignore[:, 1], s - ignore[:, 0], ignore[:, 3]], axis=1)
         return hsv_jitter(image, self.hsv_gains, rng), boxes, ignore
 
-    def __getitem__(self, index: int) -> dict[str, Any]:
+    def __getitem__(self, key: int | tuple[int, int]) -> dict[str, Any]:
+        index, seed = key if isinstance(key, tuple) else (key, None)
         item = self.items[index]
         if self.train:
-            # Drawn from torch's generator so DataLoader workers and successive epochs all differ.
-            rng = np.random.default_rng(int(torch.randint(0, 2**62, ())))
+            rng = np.random.default_rng(int(torch.randint(0, 2**62, ())) if seed is None else seed)
             image, boxes, ignore = self._augment(index, rng)
         else:
             pixels, boxes, ignore = self.load(index)
@@ -459,6 +462,8 @@ class DetectorDataModule(L.LightningDataModule):
         jpeg_quality: cache encoding quality.
         flip_prob, scale_range, hsv_gains, mosaic_prob: training augmentations (``WindowDataset``).
         scale, images_root: ``SynLocDataset``'s, for frames at another resolution or in another folder.
+        seed: of the training order and augmentations (:mod:`synloc_exp.training.sampling`); None: the run's
+            seed (``PL_GLOBAL_SEED``).
     """
 
     def __init__(
@@ -484,6 +489,7 @@ class DetectorDataModule(L.LightningDataModule):
         mosaic_prob: float = 0.0,
         scale: float = 1.0,
         images_root: str | os.PathLike | None = None,
+        seed: int | None = None,
     ) -> None:
         super().__init__()
         if train_domain not in DOMAINS:
@@ -505,6 +511,7 @@ class DetectorDataModule(L.LightningDataModule):
         self.jpeg_quality = int(jpeg_quality)
         self.scale = float(scale)
         self.images_root = images_root
+        self.seed = seed
         self.augment = {
             "flip_prob": flip_prob,
             "scale_range": tuple(scale_range),
@@ -551,25 +558,25 @@ class DetectorDataModule(L.LightningDataModule):
         for name in wanted.get(stage, tuple(self.splits)):
             self.dataset(name)
 
-    def _loader(self, stage: str, shuffle: bool) -> DataLoader:
+    def _eval_loader(self, stage: str) -> DataLoader:
         return DataLoader(
             self.dataset(stage),
-            batch_size=self.batch_size if stage == "train" else self.val_batch_size,
-            shuffle=shuffle,
-            drop_last=shuffle and len(self.dataset(stage)) > self.batch_size,
+            batch_size=self.val_batch_size,
             num_workers=self.num_workers,
             persistent_workers=self.num_workers > 0,
             collate_fn=collate,
         )
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader("train", shuffle=True)
+        return train_loader(
+            self.dataset("train"), self.batch_size, self.num_workers, collate, seed=self.seed, trainer=self.trainer
+        )
 
     def val_dataloader(self) -> DataLoader:
-        return self._loader("val", shuffle=False)
+        return self._eval_loader("val")
 
     def test_dataloader(self) -> DataLoader:
-        return self._loader("test", shuffle=False)
+        return self._eval_loader("test")
 
     def predict_dataloader(self) -> DataLoader:
-        return self._loader("test", shuffle=False)
+        return self._eval_loader("test")

@@ -30,6 +30,7 @@ from torch.utils.data import Dataset
 from synloc_exp.boxes import apply_affine, box_to_center_scale, compose_affine, invert_affine, warp_matrices
 from synloc_exp.data import SynLocDataset, dataset_fingerprint
 from synloc_exp.io import config_hash, read_json, write_json
+from synloc_exp.training.sampling import train_loader
 
 log = logging.getLogger(__name__)
 
@@ -342,7 +343,9 @@ class PoseCropDataset(Dataset):
     ``ds[i]`` is a dict of tensors: ``image`` (3, H, W) uint8 RGB, ``keypoints`` (K, 2) input pixels,
     ``visible`` (K,) 1.0 where the keypoint is annotated visible and inside the input, ``crop_to_frame``
     (2, 3) float64 (input pixels -> frame pixels), ``index`` (the crop's index in the cache).
-    With ``augment=None`` the crop is the plain padded box (evaluation).
+    With ``augment=None`` the crop is the plain padded box (evaluation). The augmentation draws come from
+    the seed in ``ds[(i, seed)]`` (what :class:`~synloc_exp.training.sampling.EpochSampler` yields), else
+    from torch's global generator.
     """
 
     def __init__(self, cache: CropCache, augment: AugmentSettings | None = None) -> None:
@@ -353,15 +356,15 @@ class PoseCropDataset(Dataset):
     def __len__(self) -> int:
         return len(self.cache)
 
-    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+    def __getitem__(self, key: int | tuple[int, int]) -> dict[str, torch.Tensor]:
+        index, seed = key if isinstance(key, tuple) else (key, None)
         a = self.cache.arrays
         center, scale = a["center"][index], a["scale"][index]
         rotation, flip = 0.0, False
         image = self.cache.read(index)
         rng = None
         if self.augment is not None:
-            # Drawn from torch's RNG so seeding, epochs and dataloader workers give distinct, reproducible draws.
-            rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()))
+            rng = np.random.default_rng(int(torch.randint(0, 2**62, ())) if seed is None else seed)
             center, scale, rotation, flip = random_box_transform(rng, center, scale, self.augment)
         frame_to_input = warp_matrices(center[None], scale[None], self.input_size, [rotation], [flip])[0]
         cache_to_input = compose_affine(frame_to_input, invert_affine(a["cache_from_frame"][index]))
@@ -393,6 +396,8 @@ class PoseDataModule(L.LightningDataModule):
         input_size, padding, margin, density, jpeg_quality: :class:`CropSettings`.
         augment: keyword arguments of :class:`AugmentSettings` (``None``: no training augmentation).
         batch_size, val_batch_size, num_workers: loader settings.
+        seed: of the training order and augmentations (:mod:`synloc_exp.training.sampling`); None: the run's
+            seed (``PL_GLOBAL_SEED``).
     """
 
     def __init__(
@@ -413,6 +418,7 @@ class PoseDataModule(L.LightningDataModule):
         batch_size: int = 64,
         val_batch_size: int | None = None,
         num_workers: int = 0,
+        seed: int | None = None,
     ) -> None:
         super().__init__()
         self.root = Path(root)
@@ -425,6 +431,7 @@ class PoseDataModule(L.LightningDataModule):
         self.batch_size = batch_size
         self.val_batch_size = val_batch_size or batch_size
         self.num_workers = num_workers
+        self.seed = seed
         self.caches: dict[str, CropCache] = {}
 
     def cache(self, stage: str) -> CropCache:
@@ -444,25 +451,23 @@ class PoseDataModule(L.LightningDataModule):
             if self.splits.get(name):
                 self.cache(name)
 
-    def _loader(self, stage: str, train: bool) -> torch.utils.data.DataLoader:
-        dataset = PoseCropDataset(self.cache(stage), self.augment if train else None)
+    def train_dataloader(self):
+        dataset = PoseCropDataset(self.cache("train"), self.augment)
+        return train_loader(dataset, self.batch_size, self.num_workers, seed=self.seed, trainer=self.trainer)
+
+    def _eval_loader(self, stage: str) -> torch.utils.data.DataLoader:
         return torch.utils.data.DataLoader(
-            dataset,
-            batch_size=self.batch_size if train else self.val_batch_size,
-            shuffle=train,
-            drop_last=train and len(dataset) > self.batch_size,
+            PoseCropDataset(self.cache(stage)),
+            batch_size=self.val_batch_size,
             num_workers=self.num_workers,
             persistent_workers=self.num_workers > 0,
         )
 
-    def train_dataloader(self):
-        return self._loader("train", True)
-
     def val_dataloader(self):
-        return self._loader("val", False)
+        return self._eval_loader("val")
 
     def test_dataloader(self):
-        return self._loader("test", False)
+        return self._eval_loader("test")
 
 
 def _augment_settings(augment: dict[str, Any]) -> AugmentSettings:

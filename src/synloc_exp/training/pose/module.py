@@ -70,7 +70,7 @@ class PoseModule(L.LightningModule):
         self.flip_indices = list(flip_indices)
         self.ema = ExpMomentumEMA(net, ema_momentum, ema_gamma) if ema_momentum is not None else None
         self._outputs: list[dict[str, np.ndarray]] = []
-        # Per-epoch throughput; no start time when resuming from a checkpoint saved at an epoch's end.
+        # Per-epoch throughput; no start time in an epoch resumed part-way (Lightning does not start it again).
         self._epoch_start: float | None = None
         self._epoch_crops = 0
 
@@ -96,7 +96,7 @@ class PoseModule(L.LightningModule):
 
     def on_train_epoch_end(self) -> None:
         if self._epoch_start is None:
-            return  # resumed from a checkpoint saved at this epoch's end: no epoch ran here
+            return  # resumed part-way through this epoch: its throughput is not known
         seconds = time.perf_counter() - self._epoch_start
         self.log_dict({"train/epoch_s": seconds, "train/crops_per_s": self._epoch_crops / max(seconds, 1e-9)})
 
