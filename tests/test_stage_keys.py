@@ -7,13 +7,19 @@ The expectations below are written from what each stage does, independently of `
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 
 import pytest
+from hydra.errors import InstantiationException
 from omegaconf import OmegaConf
 
+from synloc_exp.data.synthetic import dataset_root
 from synloc_exp.orchestration.config import compose
+from synloc_exp.orchestration.models import build_datamodule
 from synloc_exp.orchestration.specs import detect_spec, localize_spec, model_spec
 from synloc_exp.orchestration.stages import StageResult, stage_key
+from synloc_exp.training.detector import data as detector_data
+from synloc_exp.training.pose import data as pose_data
 from synloc_exp.training.trainer import trainer_config
 
 
@@ -29,19 +35,67 @@ DETECTOR = StageResult("train_detector", "detector-key", None, {})
 POSE = StageResult("train_pose", "pose-key", None, {})
 DETECTIONS = StageResult("detect", "detections-key", None, {})
 
+
+def _detector_crops(cfg) -> str:
+    """The key of the detector's window cache of a split, from the data module the config builds."""
+    dm = build_datamodule(cfg, "detector", Path("/nonexistent"))
+    return detector_data.cache_key(
+        "f",
+        dm.train_domain,
+        dm.input_size,
+        dm.slice_size,
+        dm.overlap,
+        dm.min_visible_fraction,
+        dm.min_size,
+        dm.jpeg_quality,
+        dm.scale,
+    )
+
+
+def _pose_crops(cfg) -> str:
+    dm = build_datamodule(cfg, "pose", Path("/nonexistent"))
+    return pose_data.cache_key("f", dm.settings, dm.scale)
+
+
 STAGES = {
+    "data": lambda cfg: dataset_root(OmegaConf.to_container(cfg.data, resolve=True)).name,
+    "detector_crops": _detector_crops,
+    "pose_crops": _pose_crops,
     "train_detector": lambda cfg: model_spec(cfg, "detector", FINGERPRINTS),
     "train_pose": lambda cfg: model_spec(cfg, "pose", FINGERPRINTS),
     "detect": lambda cfg: detect_spec(cfg, "test", "f", DETECTOR),
     "localize": lambda cfg: localize_spec(cfg, "test", "f", DETECTIONS, POSE),
 }
-DATA_LOCATION = ("data.name", "data.root", "data.images_root", "data.splits", "data.workers")
+# The synthetic dataset: what is generated, not where it goes, how many processes make it or how it is read.
+DATA_LOCATION = ("data.name", "data.root", "data.images_root", "data.splits", "data.workers", "data.scale")
 # What each stage reads (resolved config subtrees), and what of it cannot change its result.
+CROP_KEYS = ("min_visible_fraction", "min_size", "jpeg_quality", "train_domain", "input_size")
 READS = {
-    "train_detector": (("detector", "seed", "data", "grid", "trainer"), DATA_LOCATION),
-    "train_pose": (("pose", "seed", "data", "trainer"), DATA_LOCATION),
-    "detect": (("tiling", "detector.input_size", "detector.inference", "data"), DATA_LOCATION),
-    "localize": (("pipeline", "pose.inference", "data"), DATA_LOCATION),
+    "data": (("data",), DATA_LOCATION),
+    "detector_crops": (
+        (
+            "detector.train_domain",
+            "detector.input_size",
+            *(f"detector.data.{k}" for k in CROP_KEYS),
+            "grid",
+            "data.scale",
+        ),
+        (),
+    ),
+    "pose_crops": (
+        (
+            "pose.input_size",
+            *(f"pose.data.{k}" for k in ("input_size", "padding", "margin", "density", "jpeg_quality")),
+            "data.scale",
+        ),
+        (),
+    ),
+    # The split files' content reaches the later stages through their fingerprints; of the data node they read
+    # the pixel scale.
+    "train_detector": (("detector", "seed", "data.scale", "grid", "trainer"), ()),
+    "train_pose": (("pose", "seed", "data.scale", "trainer"), ()),
+    "detect": (("tiling", "detector.input_size", "detector.inference", "data.scale"), ()),
+    "localize": (("pipeline", "pose.inference", "data.scale"), ()),
 }
 NOT_TRAINING = ("name", "inference", "data.num_workers", "data.val_batch_size", "epochs_by_domain")
 TRAINER_RUNTIME = ("accelerator", "log_every_n_steps", "enable_model_summary", "enable_progress_bar")
@@ -89,6 +143,8 @@ def _inputs(cfg, stage: str) -> dict:
         ignored = ignored + tuple(f"{model}.{k}" for k in NOT_TRAINING) + tuple(f"trainer.{k}" for k in TRAINER_RUNTIME)
         if stage == "train_detector" and resolved["detector"]["train_domain"] != "sahi_crops":
             reads = tuple(r for r in reads if r != "grid")
+    if stage == "detector_crops" and _resolved(cfg, "detector.train_domain") != "sahi_crops":
+        reads = tuple(r for r in reads if r != "grid")
     if stage == "localize":
         ignored = ignored + tuple(f"pipeline.{k}" for k in PIPELINE_RUNTIME)
     return {
@@ -120,7 +176,13 @@ def test_every_leaf_changes_exactly_the_stages_that_depend_on_it(base):
         except Exception:  # noqa: BLE001 - a mutated leaf another one interpolates by name
             continue
         for stage, spec in STAGES.items():
-            changed = stage_key(spec(cfg)) != keys[stage]
+            try:
+                changed = stage_key(spec(cfg)) != keys[stage]
+            except (
+                ValueError,
+                InstantiationException,
+            ):  # the stage refuses the mutated value (e.g. an input size not a multiple of 32)
+                continue
             expected = _inputs(cfg, stage) != inputs[stage]
             if changed != expected:
                 wrong.append(f"{stage}: {path}={value!r} -> key changed {changed}, expected {expected}")
@@ -134,8 +196,10 @@ def test_every_leaf_changes_exactly_the_stages_that_depend_on_it(base):
         ("+trainer.gradient_clip_val=1.0", {"train_detector"}),  # the pose recipe sets its own clip value
         ("++trainer.accumulate_grad_batches=2", {"train_detector", "train_pose"}),
         ("trainer=ddp", {"train_detector", "train_pose"}),
-        ("+data.scale=0.5", {"train_detector", "train_pose", "detect", "localize"}),
+        ("+data.scale=0.5", {"detector_crops", "pose_crops", "train_detector", "train_pose", "detect", "localize"}),
         ("seed=3", {"train_detector", "train_pose"}),
+        ("data.num_images.train=7", {"data"}),
+        ("data.workers=5", set()),
         ("pipeline.num_workers=5", set()),
         ("detector.data.num_workers=7", set()),
         ("trainer.enable_model_summary=false", set()),

@@ -27,12 +27,12 @@ NOT_RESULT = {
     "model": ("name", "inference", "data.num_workers", "data.val_batch_size", "epochs_by_domain"),
     # the effective Trainer node of a training stage (top-level `trainer` with the model's overrides on top)
     "trainer": ("accelerator", "log_every_n_steps", "enable_model_summary", "enable_progress_bar"),
-    # the `data` node: where the files are and how many processes generate them (the content is in the split
-    # fingerprints)
-    "data": ("name", "root", "images_root", "splits", "workers"),
     # the `pipeline` node of the localize stage: how fast results come, not what they are
     "pipeline": ("num_workers", "device", "frames_per_batch", "detector_batch_size", "pose_batch_size"),
 }
+# What the stages read of the `data` node besides the split files (whose content is in their fingerprints):
+# the pixel scale the frames are read at.
+DATA_READING = ("scale",)
 # Bumped when a stage's outputs change meaning, so every cached stage of that name is rebuilt.
 STAGE_FORMAT = {"train_detector": 1, "train_pose": 1, "detect": 1, "localize": 1}
 
@@ -105,7 +105,7 @@ def task_reads_no_data(cfg: DictConfig) -> bool:
 
 
 def _data(cfg: DictConfig) -> dict:
-    return without(cfg.data, NOT_RESULT["data"])
+    return {key: plain(cfg.data[key]) for key in DATA_READING if key in cfg.data}
 
 
 def model_spec(cfg: DictConfig, model: str, fingerprints: Mapping[str, str]) -> dict:

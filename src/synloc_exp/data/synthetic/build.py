@@ -68,7 +68,8 @@ DEFAULT_ARENA_SPLITS = {
     "challenge": [15, 16],
 }
 # Keys of the `data` config node that do not change the generated files.
-NON_GENERATION_KEYS = ("name", "root", "splits", "workers")
+# Settings that do not change the generated files: where they go, which splits, processes, how they are read.
+NON_GENERATION_KEYS = ("name", "root", "splits", "workers", "scale", "images_root")
 MANIFEST = "synthetic.json"
 FRAMES_PER_PROCESS = 8
 

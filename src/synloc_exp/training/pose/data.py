@@ -126,8 +126,11 @@ class CropCache:
         return {"images": images, "annotations": annotations, "categories": [{"id": 1, "name": "person"}]}
 
 
-def cache_key(fingerprint: str, settings: CropSettings) -> str:
-    return config_hash({"fingerprint": fingerprint, "settings": asdict(settings), "version": CACHE_VERSION})
+def cache_key(fingerprint: str, settings: CropSettings, scale: float = 1.0) -> str:
+    """The crops of a split: its content, the crop settings and the pixel scale the frames are read at."""
+    return config_hash(
+        {"fingerprint": fingerprint, "settings": asdict(settings), "scale": float(scale), "version": CACHE_VERSION}
+    )
 
 
 def build_crop_cache(dataset, cache_root: str | os.PathLike, fingerprint: str, settings: CropSettings) -> CropCache:
@@ -137,7 +140,7 @@ def build_crop_cache(dataset, cache_root: str | os.PathLike, fingerprint: str, s
     a build writes into a temporary folder renamed into place only when complete.
     """
     root = Path(cache_root) / "pose_crops"
-    path = root / f"{dataset.split}-{cache_key(fingerprint, settings)}"
+    path = root / f"{dataset.split}-{cache_key(fingerprint, settings, dataset.scale)}"
     root.mkdir(parents=True, exist_ok=True)
     with FileLock(str(path) + ".lock"):
         if not (path / "index.npz").is_file():
