@@ -4,6 +4,9 @@ evaluate -> report.
 Each stage is keyed by its spec (:mod:`~synloc_exp.orchestration.specs`), so the arms of the ablation share
 what they have in common: `make ablations` trains the full-image detector, the SAHI-crop detector and the
 pose model once each, and a finished experiment reruns in seconds.
+
+Under DDP (``trainer=ddp``) every rank runs the experiment; the ranks other than 0 take part in its trainings
+only, and rank 0 alone records, detects, localizes and evaluates.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from synloc_exp.orchestration.specs import (
     needs_pose,
     required_splits,
 )
-from synloc_exp.orchestration.stages import StageCache, StageResult
+from synloc_exp.orchestration.stages import StageCache, StageResult, is_global_zero
 from synloc_exp.reporting.experiment_report import log_experiment
 
 log = logging.getLogger(__name__)
@@ -42,13 +45,16 @@ def model_stage(cfg: DictConfig, model: str, cache: StageCache, tracker, fingerp
     def build(folder: Path):
         with tracker.child(name, tags={"stage": name, "stage_key": folder.name}) as child:
             checkpoint = Path(train_model(cfg, model, folder, child))
+            if not is_global_zero():
+                return {}, {}  # this rank took part in the training; rank 0 keeps its result
             final = folder / "model.ckpt"
             shutil.copyfile(checkpoint, final)
             child.log_artifact(final, "checkpoints")
             write_json(folder / "run.json", {"run_id": child.run_id})
         return {"checkpoint": final, "run": folder / "run.json"}, {}
 
-    return cache.get_or_build(name, model_spec(cfg, model, fingerprints), build)
+    # Every DDP rank of this run trains (the output folder names the run on all of them).
+    return cache.get_or_build(name, model_spec(cfg, model, fingerprints), build, job=str(cfg.paths.output_dir))
 
 
 def model_stages(cfg: DictConfig, cache: StageCache, tracker, fingerprints):
@@ -124,6 +130,8 @@ def run_experiment(cfg: DictConfig, tracker) -> dict[str, float]:
         }
     )
     detector, pose = model_stages(cfg, cache, tracker, fingerprints)
+    if not is_global_zero():
+        return {}
     localized, throughput = {}, {}
     for split in exp.splits:
         detections = detect_stage(cfg, cache, split, root, fingerprints[split], detector)

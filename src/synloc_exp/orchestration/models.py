@@ -5,6 +5,9 @@ Hydra wiring only: the ``detector`` and ``pose`` config groups hold ``net``, ``m
 (``_target_``) and Trainer overrides; the training layer's classes know nothing about them. Training resumes
 from ``out_dir/checkpoints/last.ckpt`` when present (an interrupted run also saves one on the way out);
 checkpoints are written atomically, so a killed run never leaves a truncated ``last.ckpt`` behind.
+
+A checkpoint is evaluated on one device by global rank 0, also after a DDP training (as Lightning advises for
+``trainer.test``: a distributed sampler would split, and pad, the test set across the ranks).
 """
 
 from __future__ import annotations
@@ -13,8 +16,9 @@ import logging
 from pathlib import Path
 
 import lightning as L
+import torch
 from hydra.utils import instantiate
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from synloc_exp.data.sources import data_root, resolve_scale
 from synloc_exp.inference.detector import load_detector
@@ -22,6 +26,7 @@ from synloc_exp.inference.localizer import Localizer, TilingSettings
 from synloc_exp.inference.pose import load_pose_net
 from synloc_exp.models.convert_mmpose import load_mmpose_weights
 from synloc_exp.orchestration.specs import training_splits
+from synloc_exp.orchestration.stages import is_global_zero
 from synloc_exp.training.trainer import evaluate_checkpoint, fit_resuming, seed_all
 
 log = logging.getLogger(__name__)
@@ -89,13 +94,42 @@ def evaluate_model(
     cfg: DictConfig, model: str, checkpoint: Path, split: str, domain: str | None = None, tracker=None
 ) -> dict[str, float]:
     """The test metrics of a checkpoint on ``split``: the detector's twelve COCO box statistics in ``domain``
-    as ``<split>/<domain>/<stat>``; the pose model's with ground-truth boxes as ``<split>/<metric>``."""
+    as ``<split>/<domain>/<stat>``; the pose model's with ground-truth boxes as ``<split>/<metric>``. On one
+    device of ``trainer.accelerator``, by global rank 0 (empty on the other DDP ranks)."""
+    leave_process_group()
+    if not is_global_zero():
+        return {}
     datamodule = build_datamodule(cfg, model, data_root(cfg, [split]), test_split=split, domain=domain)
     prefix = f"{split}/{datamodule.train_domain}" if model == "detector" else split
     node = model_cfg(cfg, model)
     return evaluate_checkpoint(
-        cfg, node, build_module(cfg, model), datamodule, checkpoint, prefix, tracker, weights_only=model == "pose"
+        one_device(cfg),
+        node,
+        build_module(cfg, model),
+        datamodule,
+        checkpoint,
+        prefix,
+        tracker,
+        weights_only=model == "pose",
     )
+
+
+def one_device(cfg: DictConfig) -> DictConfig:
+    """``cfg`` with its Trainer on one device of the same accelerator, in one process."""
+    cfg = cfg.copy()
+    with open_dict(cfg):
+        cfg.trainer = cfg.trainer.copy()
+        cfg.trainer.devices, cfg.trainer.num_nodes, cfg.trainer.strategy = 1, 1, "auto"
+        cfg.trainer.sync_batchnorm = False
+    return cfg
+
+
+def leave_process_group() -> None:
+    """Close the process group a DDP training leaves behind, on every rank once all have reached it: the
+    modules gather their evaluation outputs whenever one exists, which would wait for the other ranks."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        torch.distributed.barrier()
+        torch.distributed.destroy_process_group()
 
 
 def build_localizer(cfg: DictConfig, detector_checkpoint: Path | None = None, pose_checkpoint: Path | None = None):

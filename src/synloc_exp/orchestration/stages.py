@@ -9,6 +9,9 @@ counts as built only when ``stage.json`` exists and every checksum matches, so
 - a stage interrupted half way is rebuilt in the same folder, so builders that checkpoint resume;
 - a corrupt or missing output (a truncated checkpoint) is detected and the stage rebuilt, never used;
 - ``force`` (stage names) rebuilds every stage of those names once per cache, from scratch.
+
+Under DDP every rank runs the experiment (Lightning re-launches the script per rank; SLURM starts one task per
+rank). Only global rank 0 locks, decides and writes; the other ranks follow it (:meth:`StageCache.follow`).
 """
 
 from __future__ import annotations
@@ -30,6 +33,12 @@ from synloc_exp.io import config_hash, read_json, sha256_file, write_json
 log = logging.getLogger(__name__)
 
 MANIFEST = "stage.json"
+# Written by rank 0 while it builds a stage that every rank of its job must run (a DDP training).
+BUILDER = "builder.json"
+FOLLOW_POLL_S = 1.0
+# The environment the launchers give a process before any Trainer exists: Lightning's re-launched DDP ranks
+# (LOCAL_RANK, NODE_RANK), torchrun (RANK), SLURM (SLURM_PROCID), LSF (JSM_NAMESPACE_RANK).
+RANK_ENV = ("RANK", "LOCAL_RANK", "NODE_RANK", "SLURM_PROCID", "JSM_NAMESPACE_RANK")
 
 
 @dataclass
@@ -87,6 +96,11 @@ class PeakMemory:
         self.peak_mb = max(self.peak_mb, self.rss_mb())
 
 
+def is_global_zero() -> bool:
+    """Whether this process is global rank 0 of a distributed training, or in none."""
+    return all(os.environ.get(key, "0") == "0" for key in RANK_ENV)
+
+
 def stage_key(spec: Mapping[str, Any]) -> str:
     return config_hash(spec, length=16)
 
@@ -106,8 +120,9 @@ class StageCache:
     def stage_dir(self, name: str, spec: Mapping[str, Any]) -> Path:
         return self.root / name / stage_key(spec)
 
-    def lookup(self, name: str, spec: Mapping[str, Any]) -> StageResult | None:
-        """The finished stage if present and intact, else None (a damaged one is reported)."""
+    def lookup(self, name: str, spec: Mapping[str, Any], repair: bool = True) -> StageResult | None:
+        """The finished stage if present and intact, else None (a damaged one is reported and, with ``repair``,
+        its manifest removed)."""
         folder = self.stage_dir(name, spec)
         manifest_path = folder / MANIFEST
         if not manifest_path.is_file():
@@ -121,8 +136,9 @@ class StageCache:
                     raise ValueError(f"output {output!r} ({path}) is missing or fails its checksum")
                 outputs[output] = path
         except (ValueError, KeyError, TypeError) as err:
-            log.warning("stage %s/%s is damaged (%s): rebuilding it", name, folder.name, err)
-            manifest_path.unlink(missing_ok=True)
+            if repair:
+                log.warning("stage %s/%s is damaged (%s): rebuilding it", name, folder.name, err)
+                manifest_path.unlink(missing_ok=True)
             return None
         return StageResult(
             name,
@@ -140,12 +156,16 @@ class StageCache:
         name: str,
         spec: Mapping[str, Any],
         build: Callable[[Path], tuple[Mapping[str, str | os.PathLike], Mapping[str, float]]],
+        job: str | None = None,
     ) -> StageResult:
         """Return the cached stage or run ``build(folder) -> (outputs {name: path}, metrics)`` under a lock.
 
         Output paths may be absolute (inside ``folder``) or relative to it. ``build`` is called in the same
-        folder after an interruption, so it can resume from what it finds there.
+        folder after an interruption, so it can resume from what it finds there. ``job``: for a ``build`` that
+        every DDP rank must run (a training), what names the job on all its ranks (its output folder).
         """
+        if not is_global_zero():
+            return self.follow(name, spec, build, job)
         folder = self.stage_dir(name, spec)
         folder.parent.mkdir(parents=True, exist_ok=True)
         with FileLock(str(folder) + ".lock"):
@@ -162,9 +182,14 @@ class StageCache:
             folder.mkdir(parents=True, exist_ok=True)
             write_json(folder / "spec.json", spec, indent=1)
             log.info("stage %s/%s: building", name, folder.name)
+            if job is not None:
+                write_json(folder / BUILDER, {"job": job})
             start = time.perf_counter()
-            with PeakMemory() as memory:
-                outputs, metrics = build(folder)
+            try:
+                with PeakMemory() as memory:
+                    outputs, metrics = build(folder)
+            finally:
+                (folder / BUILDER).unlink(missing_ok=True)
             wall = time.perf_counter() - start
             resolved = {k: (folder / Path(v)).resolve() for k, v in outputs.items()}
             for output, path in resolved.items():
@@ -187,3 +212,37 @@ class StageCache:
         result = StageResult(name, folder.name, folder, resolved, manifest["metrics"], False, wall, memory.peak_mb)
         self.results.append(result)
         return result
+
+    def follow(
+        self, name: str, spec: Mapping[str, Any], build: Callable[[Path], Any], job: str | None = None
+    ) -> StageResult:
+        """A DDP rank other than 0: the stage as rank 0 finds or builds it, without a lock or a write.
+
+        Rank 0 may wait for another job's lock and then find the stage cached, so this rank runs ``build`` (its
+        part of the training) only once rank 0 has named ``job`` in the stage's builder file; otherwise it
+        waits for the manifest. What its ``build`` returns is dropped: rank 0 keeps the stage. The wait ends
+        with an error if the process that started this one (rank 0 after Lightning's re-launch) has ended.
+        """
+        folder = self.stage_dir(name, spec)
+        # A forced stage is rebuilt by rank 0 whatever the cache holds: its old manifest is not the answer.
+        forced = job is not None and name in self.force and folder not in self.forced
+        parent = os.getppid()
+        log.info("stage %s/%s: following rank 0", name, folder.name)
+        while True:
+            cached = None if forced else self.lookup(name, spec, repair=False)
+            if cached is not None:
+                self.results.append(cached)
+                return cached
+            builder = folder / BUILDER
+            if job is not None and builder.is_file():
+                try:
+                    building = read_json(builder).get("job") == job
+                except (OSError, ValueError):  # removed or replaced between the two calls
+                    building = False
+                if building:
+                    self.forced.add(folder)
+                    build(folder)
+                    return StageResult(name, folder.name, folder, {})
+            if os.getppid() != parent:
+                raise RuntimeError(f"stage {name}/{folder.name}: the process that started this rank has ended")
+            time.sleep(FOLLOW_POLL_S)

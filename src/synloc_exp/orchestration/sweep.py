@@ -13,7 +13,6 @@ import atexit
 import contextlib
 import logging
 import os
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -133,9 +132,10 @@ class SweepTracking(Callback):
             handle.write(text)
         self.summary_dir.mkdir(parents=True, exist_ok=True)
         latest = self.summary_dir / "summary.md"
-        # The latest sweep's summary; every earlier one stays in its own sweep folder.
-        shutil.copyfile(path, latest.with_suffix(".md.part"))
-        os.replace(latest.with_suffix(".md.part"), latest)
+        # The latest sweep's summary; every earlier one stays in its own sweep folder. Written through a
+        # temporary file of its own: parallel jobs (submitit, joblib) each rewrite it as they end.
+        with atomic_write(latest) as handle:
+            handle.write(text)
         parent = self._parent()
         if parent is not None and final:
             parent.log_artifact(path)

@@ -9,6 +9,9 @@ Every run records the process that owns it (``synloc.pid``, ``synloc.host``, ``s
 ends FINISHED, FAILED on an error, or KILLED on Ctrl+C or SIGTERM; one whose process died without a word
 (SIGKILL, out of memory) is marked KILLED by the next start of the same stage or sweep, which links it as
 ``synloc.previous_run_id``.
+
+Under DDP every rank runs the task (Lightning re-launches the script per rank); only global rank 0 records it:
+on the other ranks :meth:`MlflowTracker.start` and :meth:`MlflowTracker.attach` give a :class:`NullTracker`.
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ from pathlib import Path
 from typing import Any
 
 from filelock import FileLock
+
+from synloc_exp.orchestration.stages import is_global_zero
 
 log = logging.getLogger(__name__)
 
@@ -253,7 +258,9 @@ class MlflowTracker:
         run_name: str | None = None,
         tags: Mapping[str, Any] | None = None,
         parent_run_id: str | None = None,
-    ) -> MlflowTracker:
+    ) -> MlflowTracker | NullTracker:
+        if not is_global_zero():
+            return NullTracker()
         experiment_id = ensure_experiment(tracking_uri, experiment_name)
         all_tags = dict(tags or {})
         if parent_run_id:
@@ -262,7 +269,9 @@ class MlflowTracker:
         return cls(tracking_uri, experiment_id, run_id)
 
     @classmethod
-    def attach(cls, tracking_uri: str, run_id: str) -> MlflowTracker:
+    def attach(cls, tracking_uri: str, run_id: str) -> MlflowTracker | NullTracker:
+        if not is_global_zero():
+            return NullTracker()
         run = _client(tracking_uri).get_run(run_id)
         return cls(tracking_uri, run.info.experiment_id, run_id)
 
