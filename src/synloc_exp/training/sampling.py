@@ -109,11 +109,12 @@ def train_loader(
     """
     seed = global_seed() if seed is None else int(seed)
     replicas, rank = (1, 0) if trainer is None else (trainer.world_size, trainer.global_rank)
+    sampler = EpochSampler(dataset, seed, replicas, rank)
     return ResumableLoader(
         dataset,
         batch_size=batch_size,
-        sampler=EpochSampler(dataset, seed, replicas, rank),
-        drop_last=len(dataset) > batch_size,
+        sampler=sampler,
+        drop_last=len(sampler) > batch_size,  # this rank's shard: a small one still trains
         num_workers=num_workers,
         persistent_workers=num_workers > 0,
         collate_fn=collate_fn,

@@ -14,6 +14,7 @@ from synloc_exp.evaluation import evaluate_boxes
 from synloc_exp.models.detector import YOLODetector
 from synloc_exp.training.detector.data import coco_ground_truth
 from synloc_exp.training.detector.loss import DetectionLoss
+from synloc_exp.training.distributed import gather_objects
 from synloc_exp.training.ema import ExpMomentumEMA
 from synloc_exp.training.optim import parameter_groups
 
@@ -118,7 +119,8 @@ class DetectorModule(L.LightningModule):
             self._eval_detections.append(det)
 
     def _eval_epoch_end(self, prefix: str) -> dict[str, float]:
-        images, detections = self._gather(self._eval_images), self._gather(self._eval_detections)
+        images = gather_objects(self.trainer, self._eval_images)
+        detections = gather_objects(self.trainer, self._eval_detections)
         self._eval_images, self._eval_detections = [], []
         if self.trainer.sanity_checking:
             return {}
@@ -143,13 +145,6 @@ class DetectorModule(L.LightningModule):
         # Every rank evaluated the gathered set, so the values agree and need no reduction.
         self.log_dict({f"{prefix}/{k}": v for k, v in stats.items()})
         return stats
-
-    def _gather(self, items: list) -> list:
-        if not (torch.distributed.is_available() and torch.distributed.is_initialized()):
-            return items
-        gathered: list[list] = [[] for _ in range(torch.distributed.get_world_size())]
-        torch.distributed.all_gather_object(gathered, items)
-        return [x for part in gathered for x in part]
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
         self._eval_step(batch, "val")

@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from synloc_exp.models.simcc import KLDiscretLoss, SimCCCodec, flip_average
+from synloc_exp.training.distributed import gather_objects
 from synloc_exp.training.ema import ExpMomentumEMA
 from synloc_exp.training.optim import parameter_groups
 from synloc_exp.training.pose.metrics import pose_metrics
@@ -147,15 +148,19 @@ class PoseModule(L.LightningModule):
         )
 
     def _eval_epoch_end(self, stage: str, loaders) -> None:
-        outputs, self._outputs = self._outputs, []
+        outputs, self._outputs = gather_objects(self.trainer, self._outputs), []
         if not outputs or self.trainer.sanity_checking:
             return
         loader = loaders[0] if isinstance(loaders, list | tuple) else loaders
+        index = np.concatenate([o["index"] for o in outputs])
+        # A distributed sampler pads with repeats: keep the first copy of each crop.
+        _, first = np.unique(index, return_index=True)
+        first.sort()
         metrics = pose_metrics(
             loader.dataset.cache,
-            np.concatenate([o["index"] for o in outputs]),
-            np.concatenate([o["keypoints"] for o in outputs]),
-            np.concatenate([o["scores"] for o in outputs]),
+            index[first],
+            np.concatenate([o["keypoints"] for o in outputs])[first],
+            np.concatenate([o["scores"] for o in outputs])[first],
         )
         self.log_dict({f"{stage}/{k}": v for k, v in metrics.items()})
 
