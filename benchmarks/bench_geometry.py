@@ -44,10 +44,17 @@ def run(report) -> None:
     except ImportError:
         return
     cam_t, undist_t = torch.tensor(matrix), torch.tensor(undist)
+    normalized = torch.from_numpy(normalize_pixels(pixels, width, height))
+    pixels_t = torch.from_numpy(pixels)
 
-    def devkit():
-        sskit.image_to_ground(cam_t, undist_t, torch.from_numpy(normalize_pixels(pixels, width, height)))
+    def devkit_from_pixels():
+        sskit.image_to_ground(cam_t, undist_t, sskit.normalize(pixels_t, (3, height, width)))
 
-    theirs = best_of(devkit)
-    report("sskit.image_to_ground points/s (same points, float64)", N / theirs, "pts/s")
-    report("speed-up ours / devkit", theirs / ours, "x")
+    # Ours starts from pixels and also flags the rays that miss the pitch; the devkit's image_to_ground
+    # starts from normalized coordinates, so it is timed both alone and with its own sskit.normalize.
+    alone = best_of(lambda: sskit.image_to_ground(cam_t, undist_t, normalized))
+    from_pixels = best_of(devkit_from_pixels)
+    report("sskit.image_to_ground points/s (same points, normalized, float64)", N / alone, "pts/s")
+    report("sskit.normalize + image_to_ground points/s (same pixels, float64)", N / from_pixels, "pts/s")
+    report("speed-up ours / devkit, from pixels (target >= 1)", from_pixels / ours, "x")
+    report("speed-up ours / devkit image_to_ground alone", alone / ours, "x")

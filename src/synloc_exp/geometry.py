@@ -148,7 +148,9 @@ def ray_cast_to_ground(camera_matrix, undist_poly, pixels_uv, width: float, heig
     x /= width
     y = uv[:, 1] - (height - 1) / 2
     y /= width
-    r_img = np.hypot(x, y)
+    r_img = x * x
+    r_img += y * y
+    np.sqrt(r_img, out=r_img)
     poly = np.asarray(undist_poly, dtype=np.float64)
     angle = np.full_like(r_img, poly[0])
     for coefficient in poly[1:]:  # Horner's rule, the same operations as np.polyval
@@ -162,14 +164,18 @@ def ray_cast_to_ground(camera_matrix, undist_poly, pixels_uv, width: float, heig
     w = h[2, 0] * x
     w += h[2, 1] * y
     w += h[2, 2]
-    xy = np.empty((len(x), 2))
+    valid = (camera_handedness(camera) * w > 0) & (angle < np.pi / 2)
+    ground = []
     with np.errstate(divide="ignore", invalid="ignore"):
         for axis in (0, 1):
-            ground = h[axis, 0] * x
-            ground += h[axis, 1] * y
-            ground += h[axis, 2]
-            ground /= w
-            xy[:, axis] = ground
-    valid = (camera_handedness(camera) * w > 0) & (angle < np.pi / 2) & np.isfinite(xy).all(1)
-    xy[~valid] = np.nan
+            g = h[axis, 0] * x
+            g += h[axis, 1] * y
+            g += h[axis, 2]
+            g /= w
+            valid &= np.isfinite(g)
+            ground.append(g)
+    invalid = ~valid
+    for g in ground:
+        np.copyto(g, np.nan, where=invalid)
+    xy = np.stack(ground, axis=1)
     return xy, valid
