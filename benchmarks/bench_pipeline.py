@@ -13,10 +13,10 @@ FRAMES = 12
 
 
 def _models(cfg, cache, fingerprints):
-    from synloc_exp.orchestration.experiment import detector_spec, pose_spec
+    from synloc_exp.orchestration.specs import model_spec
 
-    detector = cache.lookup("train_detector", detector_spec(cfg, fingerprints))
-    pose = cache.lookup("train_pose", pose_spec(cfg, fingerprints))
+    detector = cache.lookup("train_detector", model_spec(cfg, "detector", fingerprints))
+    pose = cache.lookup("train_pose", model_spec(cfg, "pose", fingerprints))
     return (detector["checkpoint"] if detector else None), (pose["checkpoint"] if pose else None)
 
 
@@ -25,7 +25,7 @@ def run(report) -> None:
 
     from synloc_exp.data.sources import data_root, open_split, split_fingerprint
     from synloc_exp.orchestration.config import compose
-    from synloc_exp.orchestration.experiment import build_localizer
+    from synloc_exp.orchestration.models import build_localizer
     from synloc_exp.orchestration.stages import StageCache
 
     for strategy, experiment in (("full", "C"), ("sahi", "B1"), ("baat", "A1"), ("gt", "GT")):
