@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -170,6 +171,21 @@ def run_cli(*args: str, cwd: Path, env: dict | None = None, timeout: float = 300
         text=True,
         timeout=timeout,
     )
+
+
+def run_in_workspace(args, work: Path, timeout: float, db: Path | None = None) -> float:
+    """``python -m synloc_exp ARGS`` with its data, cache and outputs under ``work`` and MLflow tracking into
+    ``db`` (default ``work/mlflow.db``); asserts that it succeeded and returns its wall time."""
+    db = db or work / "mlflow.db"
+    paths = [
+        f"paths.data_dir={work / 'data'}",
+        f"paths.cache_dir={work / 'cache'}",
+        f"paths.outputs_dir={work / 'outputs'}",
+    ]
+    start = time.perf_counter()
+    done = run_cli(*args, *paths, cwd=work, env={"MLFLOW_TRACKING_URI": f"sqlite:///{db}"}, timeout=timeout)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-5000:]
+    return time.perf_counter() - start
 
 
 @pytest.fixture(scope="session")

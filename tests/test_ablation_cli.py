@@ -3,40 +3,18 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
-import time
 
 import pytest
 from mlflow.tracking import MlflowClient
 
+from conftest import run_in_workspace
+
 ARMS = {"C", "B1", "B2", "A1", "A2", "GT", "bbox_bottom"}
-
-
-def _run(args, tmp_path, timeout):
-    env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'mlflow.db'}"}
-    overrides = [
-        f"paths.data_dir={tmp_path / 'data'}",
-        f"paths.cache_dir={tmp_path / 'cache'}",
-        f"paths.outputs_dir={tmp_path / 'outputs'}",
-    ]
-    start = time.perf_counter()
-    done = subprocess.run(
-        [sys.executable, "-m", "synloc_exp", *args, *overrides],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-5000:]
-    return time.perf_counter() - start
 
 
 @pytest.mark.slow
 def test_smoke_ablation_sweep_end_to_end(tmp_path):
-    first = _run(["+sweeps=ablations", "scale=smoke"], tmp_path, timeout=1500)
+    first = run_in_workspace(["+sweeps=ablations", "scale=smoke"], tmp_path, timeout=1500)
     client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
     experiment = client.get_experiment_by_name("synloc-exp")
     runs = client.search_runs([experiment.experiment_id], max_results=1000)
@@ -65,7 +43,7 @@ def test_smoke_ablation_sweep_end_to_end(tmp_path):
     assert "A1 (this run)" in summary and "97.44" in summary
     assert "summary.md" in {a.path for a in client.list_artifacts(parent_id)}
 
-    second = _run(["+sweeps=ablations", "scale=smoke"], tmp_path, timeout=900)
+    second = run_in_workspace(["+sweeps=ablations", "scale=smoke"], tmp_path, timeout=900)
     latest = max((tmp_path / "outputs" / "ablations").glob("*/"), key=lambda p: p.stat().st_mtime)
     stages = [s for p in latest.glob("*/stages.json") for s in json.loads(p.read_text())]
     assert stages and all(s["cached"] for s in stages)
@@ -74,7 +52,7 @@ def test_smoke_ablation_sweep_end_to_end(tmp_path):
 
 @pytest.mark.slow
 def test_one_experiment_at_smoke_scale_through_the_cli(tmp_path):
-    _run(["+experiment=A1", "scale=smoke", f"hydra.run.dir={tmp_path / 'run'}"], tmp_path, timeout=600)
+    run_in_workspace(["+experiment=A1", "scale=smoke", f"hydra.run.dir={tmp_path / 'run'}"], tmp_path, timeout=600)
     assert (tmp_path / "run" / "submission_test.zip").is_file()
     result = json.loads((tmp_path / "run" / "result.json").read_text())
     assert result["experiment"] == "A1" and 0.0 <= result["metrics"]["test/map_locsim"] <= 1.0
@@ -84,7 +62,7 @@ def test_localize_then_evaluate_through_the_cli(tmp_path):
     # The localizer's documented commands; the models come from the stage cache (trained here at smoke scale,
     # too briefly to score above the default 0.05, hence every box is kept).
     predictions = tmp_path / "predictions_test.json"
-    _run(
+    run_in_workspace(
         [
             "task=localize",
             "tiling=baat",
@@ -99,7 +77,7 @@ def test_localize_then_evaluate_through_the_cli(tmp_path):
     results = json.loads(predictions.read_text())
     assert results and {"image_id", "score", "bbox", "keypoints", "position_on_pitch"} <= set(results[0])
     run_dir = tmp_path / "evaluate"
-    _run(
+    run_in_workspace(
         ["task=evaluate", f"task.predictions={predictions}", "split=test", "scale=smoke", f"hydra.run.dir={run_dir}"],
         tmp_path,
         timeout=300,

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import os
 import pickle
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -18,6 +16,7 @@ import pytest
 import torch
 from mlflow.tracking import MlflowClient
 
+from conftest import run_in_workspace
 from synloc_exp.io import read_json, sha256_file, write_json
 from synloc_exp.orchestration import stages
 from synloc_exp.orchestration.stages import BUILDER, MANIFEST, StageCache
@@ -25,28 +24,13 @@ from synloc_exp.orchestration.stages import BUILDER, MANIFEST, StageCache
 pytestmark = pytest.mark.slow
 
 ARMS = {"C", "B1", "B2", "A1", "A2", "GT", "bbox_bottom"}
+
+
+def _run_db(args, work: Path, db: Path, timeout: float) -> float:
+    return run_in_workspace(args, work, timeout, db)
+
+
 BATCH_KEY = {"detector": "detector.batch_size", "pose": "pose.data.batch_size"}
-
-
-def _cli(args, work: Path, db: Path, timeout: float) -> float:
-    """``python -m synloc_exp ARGS`` on ``work``'s data, cache and outputs, tracking into ``db``; the wall time."""
-    env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{db}"}
-    paths = [
-        f"paths.data_dir={work / 'data'}",
-        f"paths.cache_dir={work / 'cache'}",
-        f"paths.outputs_dir={work / 'out'}",
-    ]
-    start = time.perf_counter()
-    done = subprocess.run(
-        [sys.executable, "-m", "synloc_exp", *args, *paths],
-        cwd=work,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-5000:]
-    return time.perf_counter() - start
 
 
 def _runs(db: Path) -> list:
@@ -89,7 +73,7 @@ def _cosine(a: torch.Tensor, b: torch.Tensor) -> float:
 
 
 def test_smoke_ablation_through_submitit_local(tmp_path):
-    wall = _cli(
+    wall = _run_db(
         ["+sweeps=ablations", "scale=smoke", "hydra/launcher=local", "hydra.sweeper.max_batch_size=2"],
         tmp_path,
         tmp_path / "mlflow.db",
@@ -138,10 +122,10 @@ def test_ddp_on_two_cpu_processes_against_one_process_at_twice_the_batch(work, m
     cfg = _compose(work, task)
     batch = int(cfg.detector.batch_size if model == "detector" else cfg.pose.data.batch_size)
     ddp_dir, one_dir = work / f"ddp_{model}", work / f"one_{model}"
-    ddp_s = _cli(
+    ddp_s = _run_db(
         [task, "scale=smoke", "trainer=ddp_cpu", f"hydra.run.dir={ddp_dir}"], work, work / f"ddp_{model}.db", 600
     )
-    one_s = _cli(
+    one_s = _run_db(
         [task, "scale=smoke", f"{BATCH_KEY[model]}={2 * batch}", f"hydra.run.dir={one_dir}"],
         work,
         work / f"one_{model}.db",
@@ -228,7 +212,7 @@ def test_ddp_on_two_cpu_processes_against_one_process_at_twice_the_batch(work, m
 
 def test_ddp_experiment_trains_on_every_rank_and_records_on_rank_zero(work):
     run_dir = work / "ddp_A1"
-    wall = _cli(
+    wall = _run_db(
         ["+experiment=A1", "scale=smoke", "trainer=ddp_cpu", f"hydra.run.dir={run_dir}"], work, work / "ddp_A1.db", 900
     )
     assert (run_dir / "train_ddp_process_1.log").is_file()
