@@ -55,8 +55,8 @@ devkit-venv: $(STAMP) ## a venv with the SynLoc devkit's own scorer (numpy<2), f
 	echo "$(CURDIR)/$(VENV)/lib/python3.11/site-packages" > $(DEVKIT)/lib/python3.11/site-packages/zz_main.pth
 
 clean: ## remove run outputs and tool caches (keeps data, stage cache and the MLflow database)
-	rm -rf outputs multirun .pytest_cache .ruff_cache .hypothesis
+	rm -rf outputs multirun .pytest_cache .ruff_cache .hypothesis .grimp_cache .import_linter_cache
 	find . -name __pycache__ -type d -prune -not -path './$(VENV)/*' -exec rm -rf {} +
 
 distclean: clean ## also remove generated data, the stage cache, the MLflow database and artifacts, and .venv
-	rm -rf data cache mlflow.db mlartifacts $(VENV)
+	rm -rf data cache mlflow.db mlflow.db.lock mlartifacts $(VENV)
