@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -321,3 +322,23 @@ def test_paper_pose_preset_is_rtmpose_x_at_288x384():
     assert list(cfg.pose.input_size) == [288, 384]
     assert (cfg.pose.net.deepen_factor, cfg.pose.net.widen_factor) == (1.33, 1.25)
     assert cfg.pose.module.optimizer.lr == 1e-4 and cfg.pose.module.scheduler.min_lr == 5e-6
+
+
+class _NotAllowed:
+    """A pickled object of a class the safe loader must refuse."""
+
+
+def test_a_checkpoint_as_mmengine_saves_it_loads_with_the_safe_loader(tmp_path):
+    """mmengine's Runner writes numpy arrays into ``meta.dataset_meta``: they load without trusted=True."""
+    net = RTMPose.from_preset("t", input_size=(192, 256))
+    source = {f"module.{k}": v for k, v in _mmpose_like_state_dict(net).items()}
+    meta = {"dataset_meta": {"sigmas": np.linspace(0.025, 0.1, 17), "flip_indices": np.arange(17), "n": np.int64(17)}}
+    path = tmp_path / "rtmpose.pth"
+    torch.save({"meta": meta, "state_dict": source}, path)
+    assert torch.serialization.get_unsafe_globals_in_checkpoint(path), "the file needs numpy globals"
+    report = load_mmpose_weights(net, path)
+    assert report.missing == []
+    refused = tmp_path / "refused.pth"
+    torch.save({"meta": {"hook": _NotAllowed()}, "state_dict": source}, refused)
+    with pytest.raises(ValueError, match="_NotAllowed.*trusted=True"):
+        load_mmpose_weights(net, refused)
