@@ -195,6 +195,18 @@ def cli():
 
 
 @pytest.fixture
+def one_torch_thread():
+    """One intra-op thread: the float arithmetic, and so the trained weights, depend on the thread count, and
+    two threads on a shared two-core machine run an order of magnitude slower than one."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture
 def assert_seeded_by_config():
     """A check of a training function ``trained(name, seed) -> state dict``: the same seed gives the same
     weights after the process's random states have moved (as an earlier stage moves them), another seed

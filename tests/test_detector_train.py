@@ -23,13 +23,7 @@ from test_detector import make_fake_dataset  # tests/ is on sys.path under pytes
 CONF = Path(__file__).resolve().parents[1] / "conf" / "detector"
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Two intra-op threads on a shared two-core machine run an order of magnitude slower than one."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

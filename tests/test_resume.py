@@ -70,13 +70,7 @@ def global_draws(monkeypatch):
         monkeypatch.setattr(module, "training_step", drawing(module.training_step))
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """The float arithmetic, and so the trained weights, depend on the intra-op thread count."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
