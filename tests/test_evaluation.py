@@ -163,14 +163,18 @@ def test_permuting_the_detections_changes_nothing(seed, n_images, tau):
     assert_same(base, evaluate_locsim(gt, shuffled, tau=tau))
 
 
+# The random scenes both backend comparisons draw (against the pycocotools port, and against the devkit).
+RANDOM_CASE_ARGS = {
+    "seed": st.integers(0, 2**31 - 1),
+    "n_images": st.integers(1, 6),
+    "tau": st.sampled_from([1.0, 5.0]),
+    "ties": st.booleans(),
+    "threshold": st.sampled_from([None, 0.0, 0.4, 0.95, 2.0]),
+}
+
+
 @HYPOTHESIS
-@given(
-    seed=st.integers(0, 2**31 - 1),
-    n_images=st.integers(1, 6),
-    tau=st.sampled_from([1.0, 5.0]),
-    ties=st.booleans(),
-    threshold=st.sampled_from([None, 0.0, 0.4, 0.95, 2.0]),
-)
+@given(**RANDOM_CASE_ARGS)
 def test_vectorized_equals_the_pycocotools_port(seed, n_images, tau, ties, threshold):
     """Random scenes, tied scores (the stable order decides), images with no GT or no detections, ignored GT
     and crowds."""
@@ -188,13 +192,7 @@ def test_both_backends_equal_the_devkit_on_random_cases(tmp_path):
     cases = []
 
     @settings(max_examples=25, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
-    @given(
-        seed=st.integers(0, 2**31 - 1),
-        n_images=st.integers(1, 6),
-        tau=st.sampled_from([1.0, 5.0]),
-        ties=st.booleans(),
-        threshold=st.sampled_from([None, 0.0, 0.4, 0.95, 2.0]),
-    )
+    @given(**RANDOM_CASE_ARGS)
     def draw(seed, n_images, tau, ties, threshold):
         gt, results = random_case(np.random.default_rng(seed), n_images, tie_scores=ties)
         assume(gt["annotations"] or results)  # nothing evaluated: the devkit divides by zero
