@@ -8,9 +8,10 @@ DB     := $(CURDIR)/mlflow.db
 ONLY   ?=
 ARGS   ?=
 DEVKIT ?= /tmp/venv-devkit
+UPSTREAM ?= /tmp/venv-upstream
 
 .DEFAULT_GOAL := help
-.PHONY: help install test test-slow lint format bench ui demo ablations devkit-venv clean distclean
+.PHONY: help install test test-slow test-upstream lint format bench ui demo ablations devkit-venv upstream-venv clean distclean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  %-12s %s\n", $$1, $$2}'
@@ -27,6 +28,9 @@ test: $(STAMP) ## run the default test suite (installs first if needed)
 
 test-slow: $(STAMP) ## run the slow tests (end-to-end CLI runs, longer trainings)
 	$(PY) -m pytest -m slow
+
+test-upstream: $(STAMP) ## compare the networks with mmpose's and mmdet's own code (needs make upstream-venv)
+	SYNLOC_UPSTREAM_PYTHON=$(UPSTREAM)/bin/python $(PY) -m pytest -m upstream
 
 lint: $(STAMP) ## ruff lint and format check, and the layer contract (import-linter)
 	$(VENV)/bin/ruff check src tests benchmarks tools
@@ -53,6 +57,11 @@ devkit-venv: $(STAMP) ## a venv with the SynLoc devkit's own scorer (numpy<2), f
 	python3 -m venv $(DEVKIT)
 	$(DEVKIT)/bin/pip install "numpy<2" xtcocotools==1.14.3 sskit==0.6.0 scipy pillow
 	echo "$(CURDIR)/$(VENV)/lib/python3.11/site-packages" > $(DEVKIT)/lib/python3.11/site-packages/zz_main.pth
+
+upstream-venv: $(STAMP) ## a venv with mmpose 1.3.2 and mmdet 3.3.0 (no compiled ops), for make test-upstream
+	python3 -m venv $(UPSTREAM)
+	$(UPSTREAM)/bin/pip install --no-deps -r tools/upstream/requirements.txt
+	echo "$(CURDIR)/$(VENV)/lib/python3.11/site-packages" > $(UPSTREAM)/lib/python3.11/site-packages/zz_main.pth
 
 clean: ## remove run outputs and tool caches (keeps data, stage cache and the MLflow database)
 	rm -rf outputs multirun .pytest_cache .ruff_cache .hypothesis .grimp_cache .import_linter_cache

@@ -47,9 +47,11 @@ PRESETS: dict[str, tuple[float, float]] = {
     "x": (1.33, 1.25),
 }
 
-# mmdet builds CSPNeXt with BN(momentum=0.03, eps=0.001); PyTorch's momentum has the same meaning here.
-BN_MOMENTUM = 0.03
-BN_EPS = 1e-3
+# mmpose's RTMPose and mmdet's RTMDet configs build every BatchNorm as ``SyncBN`` with PyTorch's defaults
+# (checked against mmpose 1.3.2 and mmdet 3.3.0 in tests/upstream); mmyolo's 0.03 / 1e-3 would change what a
+# published checkpoint computes.
+BN_MOMENTUM = 0.1
+BN_EPS = 1e-5
 
 
 class ConvModule(nn.Module):
