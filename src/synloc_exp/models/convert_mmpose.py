@@ -19,20 +19,18 @@ and training leftovers). Three kinds of tensors need more than a copy:
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import os
-import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from synloc_exp.io import atomic_path
+from synloc_exp.models.checkpoint_io import extract_state_dict, read_checkpoint
 from synloc_exp.models.rtmpose import RTMPose
 
 log = logging.getLogger(__name__)
@@ -86,14 +84,6 @@ def map_key(mmpose_key: str) -> str | None:
     """mmpose checkpoint key -> this project's key (the same names), or None for keys to drop."""
     key = mmpose_key.removeprefix("module.")
     return key if key.startswith(KEPT_PREFIXES) else None
-
-
-def extract_state_dict(checkpoint: Mapping) -> Mapping[str, torch.Tensor]:
-    """The weights of an mmengine checkpoint (``{"state_dict": ...}``) or of a bare state dict."""
-    state = checkpoint.get("state_dict", checkpoint)
-    if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise ValueError("mmpose checkpoint: expected a dict of tensors, or a dict with a 'state_dict' of tensors")
-    return state
 
 
 def select_keypoint_rows(tensor: torch.Tensor, sources: Sequence[Sequence[int]], key: str) -> torch.Tensor:
@@ -169,45 +159,6 @@ def convert_mmpose_state_dict(
     return out, report
 
 
-# What mmengine's Runner pickles besides tensors: numpy arrays and scalars in ``meta`` (``dataset_meta``). These
-# rebuild plain arrays and nothing else, so the safe loader may allow them; any other global needs trusted=True.
-NUMPY_GLOBALS = (
-    "numpy.core.multiarray._reconstruct",
-    "numpy._core.multiarray._reconstruct",
-    "numpy.core.multiarray.scalar",
-    "numpy._core.multiarray.scalar",
-    "numpy.ndarray",
-    "numpy.dtype",
-)
-
-
-def _numpy_global(name: str):
-    allowed = name in NUMPY_GLOBALS or (name.startswith("numpy.dtypes.") and name.endswith("DType"))
-    if not allowed:
-        return None
-    module, _, attr = name.rpartition(".")
-    with warnings.catch_warnings():  # numpy 2 warns on the numpy.core alias that numpy 1 checkpoints name
-        warnings.simplefilter("ignore", DeprecationWarning)
-        return getattr(importlib.import_module(module), attr), name
-
-
-def safe_load(path: Path) -> Mapping:
-    """A checkpoint through torch's safe loader (``weights_only``), allowing the numpy arrays mmengine writes into
-    its metadata; a checkpoint needing any other global is refused, naming it."""
-    names = torch.serialization.get_unsafe_globals_in_checkpoint(path)
-    allowed = [_numpy_global(name) for name in names]
-    refused = [name for name, entry in zip(names, allowed, strict=True) if entry is None]
-    if refused:
-        raise ValueError(
-            f"{path}: the safe loader refuses the globals {refused} (only tensors and numpy arrays are allowed); "
-            "if you trust the file, pass trusted=True"
-        )
-    # The dtype classes the arrays are rebuilt with (numpy >= 1.25) are not listed among the file's globals.
-    dtypes = [getattr(np.dtypes, name) for name in dir(np.dtypes) if name.endswith("DType")]
-    with torch.serialization.safe_globals([*allowed, *dtypes]):
-        return torch.load(path, map_location="cpu", weights_only=True)
-
-
 def load_mmpose_weights(
     model: nn.Module,
     path: str | os.PathLike,
@@ -225,7 +176,7 @@ def load_mmpose_weights(
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"mmpose checkpoint not found: {path}")
-    checkpoint = torch.load(path, map_location="cpu", weights_only=False) if trusted else safe_load(path)
+    checkpoint = read_checkpoint(path, trusted=trusted)
     target = model.state_dict()
     w, h = model.input_size
     src_w, src_h = src_input_size or (w, h)
