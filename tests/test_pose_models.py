@@ -8,10 +8,14 @@ import numpy as np
 import pytest
 import torch
 
+from synloc_exp.models import StateDictMismatch, check_state_dict, load_mmpose_weights
 from synloc_exp.models.convert_mmpose import (
+    COCO17_KEYPOINTS,
+    DROPPED_PREFIXES,
+    HALPE26_KEYPOINTS,
     SYNLOC_FROM_COCO17,
+    SYNLOC_FROM_HALPE26,
     convert_mmpose_state_dict,
-    load_mmpose_weights,
     map_key,
 )
 from synloc_exp.models.cspnext import PRESETS
@@ -222,17 +226,29 @@ def test_flip_average_swaps_channels_by_flip_indices():
 
 # ---- converter ------------------------------------------------------------------------------------------
 def _mmpose_like_state_dict(net: RTMPose, source_keypoints: int = 17) -> dict[str, torch.Tensor]:
-    """An mmpose-named RTMPose state dict: this model's names (identical to mmpose's), a 17-keypoint
-    final layer, plus the extra entries an mmengine checkpoint carries."""
+    """An mmpose-named RTMPose state dict: this model's names (identical to mmpose's) with random values and a
+    final layer of ``source_keypoints`` rows."""
     state = {}
     for key, value in net.state_dict().items():
         if key.startswith("head.final_layer."):
             value = torch.randn((source_keypoints,) + tuple(value.shape[1:]))
-        else:
-            value = torch.randn_like(value.float()).to(value.dtype)
-        state[key] = value
-    state["data_preprocessor.mean"] = torch.zeros(3)
+        elif value.is_floating_point():
+            value = torch.randn_like(value)
+        state[key] = value.clone()
     return state
+
+
+def _save(path: Path, state: dict[str, torch.Tensor], meta: dict | None = None, legacy: bool = False) -> Path:
+    """An mmengine-style checkpoint (``meta``, ``state_dict`` with DDP's ``module.`` prefix)."""
+    checkpoint = {"meta": meta or {}, "state_dict": {f"module.{k}": v for k, v in state.items()}}
+    torch.save(checkpoint, path, _use_new_zipfile_serialization=not legacy)
+    return path
+
+
+@pytest.fixture(scope="module")
+def tiny_t():
+    """RTMPose-t at 192x256, the smallest published configuration."""
+    return RTMPose.from_preset("t", input_size=(192, 256))
 
 
 # Keys that appear in mmpose's RTMPose checkpoints (names from mmpose 1.3, shapes for RTMPose-t).
@@ -253,46 +269,132 @@ KNOWN_MMPOSE_KEYS = {
 }
 
 
-def test_converter_covers_every_key_and_selects_head_rows():
-    net = RTMPose.from_preset("t", input_size=(192, 256))
-    source = _mmpose_like_state_dict(net)
+def test_converter_covers_every_key_and_selects_coco_rows(tiny_t):
+    source = _mmpose_like_state_dict(tiny_t)
     for key, shape in KNOWN_MMPOSE_KEYS.items():
         assert tuple(source[key].shape) == shape, key
-    converted, report = convert_mmpose_state_dict(source, net.state_dict())
-    assert report.missing == [] and report.coverage == 1.0
-    assert report.dropped == ["data_preprocessor.mean"]
-    assert set(converted) == set(net.state_dict())
+    source["data_preprocessor.mean"] = torch.zeros(3)
+    converted, report = convert_mmpose_state_dict(source, tiny_t)
+    assert report.dropped == ["data_preprocessor.mean"] and DROPPED_PREFIXES == ("data_preprocessor.",)
+    assert set(converted) == set(tiny_t.state_dict()) and report.keypoint_sources == SYNLOC_FROM_COCO17
+    assert sorted(report.keypoint_rows) == ["head.final_layer.bias", "head.final_layer.weight"]
+    assert len(report.copied) + 2 == len(converted)
     w = source["head.final_layer.weight"]
     torch.testing.assert_close(converted["head.final_layer.weight"][0], (w[11] + w[12]) / 2)
     torch.testing.assert_close(converted["head.final_layer.weight"][1], (w[15] + w[16]) / 2)
     torch.testing.assert_close(converted["backbone.stem.0.conv.weight"], source["backbone.stem.0.conv.weight"])
-    net.load_state_dict(converted)
-    assert SYNLOC_FROM_COCO17 == ((11, 12), (15, 16))
+    assert [COCO17_KEYPOINTS[i] for group in SYNLOC_FROM_COCO17 for i in group] == [
+        "left_hip",
+        "right_hip",
+        "left_ankle",
+        "right_ankle",
+    ]
 
 
-def test_converter_resizes_to_another_input_size(tmp_path):
-    src_net = RTMPose.from_preset("t", input_size=(192, 256))
-    source = _mmpose_like_state_dict(src_net)
-    path = tmp_path / "rtmpose.pth"
-    torch.save({"meta": {"note": "mmengine"}, "state_dict": {f"module.{k}": v for k, v in source.items()}}, path)
+def test_halpe26_head_maps_to_the_mid_hip_and_the_feet_by_default(tiny_t):
+    """The published RTMPose-X Body-7 384x288 checkpoint has a Halpe-26 head."""
+    assert HALPE26_KEYPOINTS[:17] == COCO17_KEYPOINTS and len(HALPE26_KEYPOINTS) == 26
+    assert [HALPE26_KEYPOINTS[i] for i in SYNLOC_FROM_HALPE26[0]] == ["hip"]
+    assert [HALPE26_KEYPOINTS[i] for i in SYNLOC_FROM_HALPE26[1]] == [
+        "left_big_toe",
+        "right_big_toe",
+        "left_heel",
+        "right_heel",
+    ]
+    source = _mmpose_like_state_dict(tiny_t, source_keypoints=26)
+    converted, report = convert_mmpose_state_dict(source, tiny_t)
+    assert report.keypoint_sources == SYNLOC_FROM_HALPE26
+    for key in ("head.final_layer.weight", "head.final_layer.bias"):
+        rows = source[key]
+        torch.testing.assert_close(converted[key][0], rows[19])
+        torch.testing.assert_close(converted[key][1], (rows[20] + rows[21] + rows[24] + rows[25]) / 4)
+
+
+def test_another_row_count_needs_keypoint_sources(tiny_t, tmp_path):
+    path = _save(tmp_path / "wholebody.pth", _mmpose_like_state_dict(tiny_t, source_keypoints=21))
+    with pytest.raises(ValueError, match=r"wholebody\.pth.* 21 keypoints.*keypoint_sources"):
+        load_mmpose_weights(tiny_t, path)
+    report = load_mmpose_weights(tiny_t, path, keypoint_sources=[(11, 12), (20,)])
+    assert report.keypoint_sources == ((11, 12), (20,))
+    with pytest.raises(ValueError, match="target keypoint 1 takes source rows \\[21\\]"):
+        load_mmpose_weights(tiny_t, path, keypoint_sources=[(11, 12), (21,)])
+    with pytest.raises(ValueError, match="keypoint_sources gives 3 keypoints, the model has 2"):
+        load_mmpose_weights(tiny_t, path, keypoint_sources=[(0,), (1,), (2,)])
+
+
+def test_all_coco_rows_kept_give_the_checkpoint_network_exactly(tmp_path):
+    """``keypoint_sources=[(i,) for i in range(17)]``: a 17-keypoint model computes what the checkpoint does."""
+    torch.manual_seed(0)
+    net = RTMPose.from_preset("t", input_size=(192, 256), num_keypoints=17).eval()
+    source = _mmpose_like_state_dict(net)
+    path = _save(tmp_path / "coco17.pth", source)
+    report = load_mmpose_weights(net, path, keypoint_sources=[(i,) for i in range(17)])
+    assert report.dropped == [] and report.resized == []
+    for key, value in net.state_dict().items():
+        torch.testing.assert_close(value, source[key], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="keypoint_sources gives 2 keypoints, the model has 17"):
+        load_mmpose_weights(net, path)
+
+
+def test_missing_unexpected_and_misshaped_keys_are_named(tiny_t, tmp_path):
+    source = _mmpose_like_state_dict(tiny_t)
+    del source["backbone.stage2.1.attention.fc.bias"]
+    source["backbone.stage2.1.extra.weight"] = torch.zeros(3)
+    source["head.gau.gamma"] = torch.zeros(3, 128)
+    path = _save(tmp_path / "broken.pth", source)
+    before = {k: v.clone() for k, v in tiny_t.state_dict().items()}
+    with pytest.raises(StateDictMismatch) as err:
+        load_mmpose_weights(tiny_t, path)
+    message = str(err.value)
+    assert str(path) in message
+    assert "1 model keys missing from the checkpoint: backbone.stage2.1.attention.fc.bias" in message
+    assert "1 checkpoint keys the model does not have: backbone.stage2.1.extra.weight" in message
+    assert "head.gau.gamma (model [2, 128], checkpoint [3, 128])" in message
+    assert err.value.mismatched == {"head.gau.gamma": ((2, 128), (3, 128))}
+    # Nothing was loaded.
+    assert all(torch.equal(v, before[k]) for k, v in tiny_t.state_dict().items())
+
+
+def test_only_the_documented_prefixes_are_dropped(tiny_t):
+    source = _mmpose_like_state_dict(tiny_t)
+    source["data_preprocessor.std"] = torch.ones(3)
+    source["neck.conv.weight"] = torch.zeros(1)
+    with pytest.raises(StateDictMismatch, match="checkpoint keys the model does not have: neck.conv.weight"):
+        convert_mmpose_state_dict(source, tiny_t)
+    assert map_key("module.backbone.stem.0.conv.weight") == "backbone.stem.0.conv.weight"
+    assert map_key("data_preprocessor.mean") is None
+    assert map_key("module.neck.conv.weight") == "neck.conv.weight"
+
+
+def test_check_state_dict_names_up_to_ten_keys_per_kind():
+    model = {f"k{i:02d}": torch.zeros(2) for i in range(12)}
+    check_state_dict(model, dict(model), "ok.pth")
+    with pytest.raises(StateDictMismatch, match=r"x\.pth: .*12 model keys missing.*k09, \.\.\. \(2 more\); see") as err:
+        check_state_dict(model, {}, "x.pth", hint="; see")
+    assert err.value.missing == sorted(model) and err.value.unexpected == [] and err.value.path == "x.pth"
+
+
+def test_converter_resizes_to_another_input_size(tiny_t, tmp_path):
+    path = _save(tmp_path / "rtmpose.pth", _mmpose_like_state_dict(tiny_t))
     net = RTMPose.from_preset("t", input_size=(96, 128))
+    with pytest.raises(StateDictMismatch, match=r"trained at 192x256.*pass src_input_size=\(192, 256\)"):
+        load_mmpose_weights(net, path)
+    with pytest.raises(
+        ValueError,
+        match=r"not trained at src_input_size 288x384.*head.cls_x.weight has shape \[384, 256\], not 576 bins",
+    ):
+        load_mmpose_weights(net, path, src_input_size=(288, 384))
     report = load_mmpose_weights(net, path, src_input_size=(192, 256))
     assert sorted(report.resized) == ["head.cls_x.weight", "head.cls_y.weight", "head.mlp.1.weight"]
-    assert report.missing == []
     with torch.no_grad():
         x, y = net(torch.rand(1, 3, 128, 96) * 255)
     assert x.shape == (1, 2, 192) and torch.isfinite(x).all() and torch.isfinite(y).all()
 
 
-def test_converter_rejects_another_model_size():
+def test_converter_rejects_another_model_size(tiny_t):
     source = _mmpose_like_state_dict(RTMPose.from_preset("s", input_size=(192, 256)))
-    with pytest.raises(ValueError, match="does not fit"):
-        convert_mmpose_state_dict(source, RTMPose.from_preset("t", input_size=(192, 256)).state_dict())
-
-
-def test_map_key():
-    assert map_key("module.backbone.stem.0.conv.weight") == "backbone.stem.0.conv.weight"
-    assert map_key("data_preprocessor.mean") is None
+    with pytest.raises(StateDictMismatch, match="another shape.*another RTMPose size"):
+        convert_mmpose_state_dict(source, tiny_t)
 
 
 # ---- configs --------------------------------------------------------------------------------------------
@@ -328,17 +430,47 @@ class _NotAllowed:
     """A pickled object of a class the safe loader must refuse."""
 
 
-def test_a_checkpoint_as_mmengine_saves_it_loads_with_the_safe_loader(tmp_path):
-    """mmengine's Runner writes numpy arrays into ``meta.dataset_meta``: they load without trusted=True."""
-    net = RTMPose.from_preset("t", input_size=(192, 256))
-    source = {f"module.{k}": v for k, v in _mmpose_like_state_dict(net).items()}
-    meta = {"dataset_meta": {"sigmas": np.linspace(0.025, 0.1, 17), "flip_indices": np.arange(17), "n": np.int64(17)}}
-    path = tmp_path / "rtmpose.pth"
-    torch.save({"meta": meta, "state_dict": source}, path)
-    assert torch.serialization.get_unsafe_globals_in_checkpoint(path), "the file needs numpy globals"
-    report = load_mmpose_weights(net, path)
-    assert report.missing == []
-    refused = tmp_path / "refused.pth"
-    torch.save({"meta": {"hook": _NotAllowed()}, "state_dict": source}, refused)
-    with pytest.raises(ValueError, match="_NotAllowed.*trusted=True"):
-        load_mmpose_weights(net, refused)
+# What parse_pose_metainfo puts into an mmengine checkpoint's meta.dataset_meta (numpy arrays, numpy scalars).
+DATASET_META = {
+    "dataset_name": "coco",
+    "num_keypoints": 17,
+    "flip_indices": [0, 2, 1, 4, 3, 6, 5, 8, 7, 10, 9, 12, 11, 14, 13, 16, 15],
+    "keypoint_colors": np.zeros((17, 3), dtype=np.uint8),
+    "skeleton_link_colors": np.zeros((19, 3), dtype=np.uint8),
+    "sigmas": np.linspace(0.025, 0.1, 17).astype(np.float32),
+    "joint_weights": np.ones(17, dtype=np.float32),
+    "n": np.int64(17),
+    "area": np.float64(0.5),
+}
+
+
+@pytest.mark.parametrize("legacy", [False, True], ids=["zip", "legacy"])
+def test_a_checkpoint_as_mmengine_saves_it_loads_with_the_safe_loader(tiny_t, tmp_path, legacy):
+    """mmengine's Runner writes numpy arrays into ``meta.dataset_meta``: they load without trusted=True, from the
+    zip format (``save_checkpoint``) and from the legacy one (mmpose's ``publish_model``)."""
+    state = _mmpose_like_state_dict(tiny_t)
+    path = _save(tmp_path / "rtmpose.pth", state, meta={"dataset_meta": DATASET_META}, legacy=legacy)
+    if not legacy:
+        assert torch.serialization.get_unsafe_globals_in_checkpoint(path), "the file needs numpy globals"
+    report = load_mmpose_weights(tiny_t, path)
+    assert report.dropped == []
+    torch.testing.assert_close(tiny_t.state_dict()["head.gau.uv.weight"], state["head.gau.uv.weight"])
+
+
+@pytest.mark.parametrize("legacy", [False, True], ids=["zip", "legacy"])
+def test_the_safe_loader_refuses_any_other_global_unless_trusted(tiny_t, tmp_path, legacy):
+    state = _mmpose_like_state_dict(tiny_t)
+    meta = {"dataset_meta": DATASET_META, "hook": _NotAllowed()}
+    path = _save(tmp_path / "refused.pth", state, meta=meta, legacy=legacy)
+    with pytest.raises(ValueError, match=r"refused\.pth.*_NotAllowed.*trusted=True"):
+        load_mmpose_weights(tiny_t, path)
+    report = load_mmpose_weights(tiny_t, path, trusted=True)
+    assert report.dropped == []
+
+
+def test_a_missing_or_weightless_checkpoint_is_named(tiny_t, tmp_path):
+    with pytest.raises(FileNotFoundError, match="nowhere.pth"):
+        load_mmpose_weights(tiny_t, tmp_path / "nowhere.pth")
+    torch.save({"meta": {"epoch": 3}}, tmp_path / "meta_only.pth")
+    with pytest.raises(ValueError, match="meta_only.pth: checkpoint: expected a dict of tensors"):
+        load_mmpose_weights(tiny_t, tmp_path / "meta_only.pth")

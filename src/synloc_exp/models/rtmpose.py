@@ -104,7 +104,9 @@ class RTMPose(nn.Module):
 
     @classmethod
     def from_preset(cls, size: str, **kwargs) -> RTMPose:
-        """``RTMPose.from_preset("x", input_size=(288, 384))``."""
+        """``RTMPose.from_preset("x", input_size=(288, 384))``: the size's CSPNeXt factors; every other default
+        (GAU width, s, expansion, CSP expand ratio and channel attention, split ratio, the stride-32 map) is that
+        of mmpose's body8 RTMPose config of that size (checked by tests/test_upstream_rtmpose.py)."""
         if size not in PRESETS:
             raise ValueError(f"RTMPose preset must be one of {sorted(PRESETS)}, got {size!r}")
         deepen, widen = PRESETS[size]
