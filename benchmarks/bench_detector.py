@@ -16,12 +16,21 @@ import torch
 from fake_frames import write_fake_split
 
 from synloc_exp.inference.detector import detect
-from synloc_exp.models.detector import YOLODetector
+from synloc_exp.models.rtmdet import RTMDet
 from synloc_exp.training.detector.data import WindowDataset, build_window_cache, collate
 from synloc_exp.training.detector.loss import DetectionLoss
 
-# (label, frame width, height, slice = input size, detector preset)
-SCALES = [("demo", 960, 540, 320, "n"), ("paper", 3840, 2160, 1280, "l")]
+# (label, frame width, height, slice = input size, detector config: conf/detector/<name>.yaml)
+SCALES = [("demo", 960, 540, 320, "default"), ("paper", 3840, 2160, 1280, "rtmdet_m")]
+
+
+def network(name: str) -> RTMDet:
+    """The (untrained) network of ``conf/detector/<name>.yaml``."""
+    from hydra.utils import instantiate
+
+    from synloc_exp.orchestration.config import compose
+
+    return instantiate(compose([f"detector={name}"]).detector.net)
 
 
 def timed(fn, repeats: int) -> float:
@@ -33,7 +42,7 @@ def timed(fn, repeats: int) -> float:
     return (time.perf_counter() - start) / repeats
 
 
-def train_step_rate(dataset: WindowDataset, net: YOLODetector, batch_size: int = 8) -> float:
+def train_step_rate(dataset: WindowDataset, net: RTMDet, batch_size: int = 8) -> float:
     """Crops/s of one optimizer step (forward, loss with assignment, backward, AdamW) on a fixed batch."""
     batch = collate([dataset[i] for i in range(batch_size)])
     criterion = DetectionLoss()
@@ -52,7 +61,7 @@ def train_step_rate(dataset: WindowDataset, net: YOLODetector, batch_size: int =
     return batch_size / timed(step, 3)
 
 
-def detect_rate(net: YOLODetector, crops: list[np.ndarray], size: int, batch_size: int, repeats: int) -> float:
+def detect_rate(net: RTMDet, crops: list[np.ndarray], size: int, batch_size: int, repeats: int) -> float:
     """Crops/s of ``detect`` (letterbox, forward, decode, NMS) over ``crops``."""
 
     def call():
@@ -63,7 +72,7 @@ def detect_rate(net: YOLODetector, crops: list[np.ndarray], size: int, batch_siz
     return len(crops) / timed(call, repeats)
 
 
-def bench_scale(report, tmp: Path, label: str, width: int, height: int, size: int, preset: str) -> None:
+def bench_scale(report, tmp: Path, label: str, width: int, height: int, size: int, name: str) -> None:
     root = tmp / label
     write_fake_split(root, width, height, 2, 20, (0.02 * height, 0.15 * height), np.random.default_rng(0))
     folder = build_window_cache(root, "train", tmp / "cache", "sahi_crops", size, size, 0.2)
@@ -71,21 +80,20 @@ def bench_scale(report, tmp: Path, label: str, width: int, height: int, size: in
     n = len(dataset)
     per_crop = timed(lambda: [dataset[i] for i in range(n)], 1) / n
     report(f"train data pipeline {label} {size}px (decode + augment)", 1 / per_crop, "crops/s")
-    net = YOLODetector.from_preset(preset)
+    net = network(name)
     crops = [dataset.load(i)[0] for i in range(min(n, 8))]
     if label == "demo":
         rate = train_step_rate(dataset, net)
-        report(f"train step yolo_{preset} {size}px, batch 8 (fwd+loss+bwd+AdamW)", rate, "crops/s")
-        report(f"inference yolo_{preset} {size}px, batch 8 (detect)", detect_rate(net, crops, size, 8, 3), "crops/s")
+        report(f"train step detector={name} {size}px, batch 8 (fwd+loss+bwd+AdamW)", rate, "crops/s")
+        rate = detect_rate(net, crops, size, 8, 3)
+        report(f"inference detector={name} {size}px, batch 8 (detect)", rate, "crops/s")
     else:
-        for name in ("n", preset):
-            model = YOLODetector.from_preset(name)
-            rate = detect_rate(model, crops[:1], size, 1, 1)
-            report(f"inference yolo_{name} {size}px, batch 1 (detect)", rate, "crops/s")
+        for other in ("default", name):
+            rate = detect_rate(network(other), crops[:1], size, 1, 1)
+            report(f"inference detector={other} {size}px, batch 1 (detect)", rate, "crops/s")
     if torch.cuda.is_available():
-        model = YOLODetector.from_preset(preset).cuda()
-        rate = detect_rate(model, (crops * 4)[:32], size, 16, 3)
-        report(f"inference yolo_{preset} {size}px on cuda, batch 16 (detect)", rate, "crops/s")
+        rate = detect_rate(network(name).cuda(), (crops * 4)[:32], size, 16, 3)
+        report(f"inference detector={name} {size}px on cuda, batch 16 (detect)", rate, "crops/s")
 
 
 def run(report) -> None:

@@ -1,5 +1,6 @@
-"""Detector: network shapes per preset, the assigner and losses on hand-made cases, the visible-fraction
-rule, the crop cache, augmentations, decoding and batched inference."""
+"""Detector: network shapes per preset, loading mmdet checkpoints (key map, BGR stem, class rows, errors), the
+assigner and losses on hand-made cases, the visible-fraction rule, the crop cache, augmentations, decoding
+and batched inference."""
 
 from __future__ import annotations
 
@@ -13,7 +14,16 @@ import torch
 
 from synloc_exp.boxes import fit_scale, letterbox, postprocess
 from synloc_exp.inference.detector import detect
-from synloc_exp.models.detector import PRESETS, DetectorOutput, YOLODetector
+from synloc_exp.models.cspnext import CSPNeXt
+from synloc_exp.models.rtmdet import (
+    MMDET_KEY_MAP,
+    PRESETS,
+    STEM_KEY,
+    DetectorOutput,
+    RTMDet,
+    load_mmdet_weights,
+    map_mmdet_key,
+)
 from synloc_exp.training.detector.assigner import TaskAlignedAssigner
 from synloc_exp.training.detector.data import (
     DetectorDataModule,
@@ -84,41 +94,177 @@ def fake_root(tmp_path_factory) -> Path:
 
 # --- network -------------------------------------------------------------------------------------------
 
+# mmdet's parameter counts of its RTMDet configs (80 classes), as tools/upstream/rtmdet_reference.py prints them
+# (mmdet 3.3.0); tests/test_upstream_rtmdet.py checks every size against mmdet itself.
+MMDET_PARAMETERS = {"tiny": 4_896_168, "s": 8_886_924, "m": 24_709_188, "l": 52_315_804, "x": 94_855_572}
+
 
 @pytest.mark.parametrize("size", sorted(PRESETS))
 def test_preset_shapes(size):
     torch.manual_seed(0)
-    net = YOLODetector.from_preset(size)
+    net = RTMDet.from_preset(size)
     out = net(torch.zeros(2, 3, 64, 96, dtype=torch.uint8))
     anchors = sum(math.ceil(64 / s) * math.ceil(96 / s) for s in (8, 16, 32))
     assert out.cls_logits.shape == (2, anchors, 1)
     assert out.boxes.shape == (2, anchors, 4)
     assert out.points.shape == (anchors, 2) and out.strides.shape == (anchors,)
     assert torch.isfinite(out.boxes).all()
-    # Boxes contain their anchor point (positive edge distances).
-    assert (out.boxes[..., :2] <= out.points).all() and (out.boxes[..., 2:] >= out.points).all()
+    if PRESETS[size]["exp_on_reg"]:  # exp keeps the edge distances positive: boxes contain their anchor point
+        assert (out.boxes[..., :2] <= out.points).all() and (out.boxes[..., 2:] >= out.points).all()
 
 
-def test_preset_parameter_classes():
-    counts = {size: YOLODetector.from_preset(size).num_parameters() / 1e6 for size in ("n", "l")}
-    assert 1.5 < counts["n"] < 3.5
-    assert 22 < counts["l"] < 28  # the paper's YOLO26-L class (~25M)
+@pytest.mark.parametrize("size", ["tiny", "s", "m"])
+def test_preset_parameters_are_mmdets(size):
+    assert RTMDet.from_preset(size, num_classes=80).num_parameters() == MMDET_PARAMETERS[size]
+
+
+def test_anchor_points_are_mmdets_priors():
+    """Level by level, row-major, at ``(j * stride, i * stride)`` (mmdet's MlvlPointGenerator, offset 0)."""
+    points, strides = RTMDet(0.167, 0.125).anchor_points(64, 96, torch.device("cpu"))
+    assert points[:3].tolist() == [[0, 0], [8, 0], [16, 0]] and points[12].tolist() == [0, 8]
+    assert points[8 * 12].tolist() == [0, 0] and points[8 * 12 + 1].tolist() == [16, 0]
+    assert points[-1].tolist() == [64, 32] and strides.unique().tolist() == [8, 16, 32]
 
 
 def test_bad_input_size_is_rejected():
     with pytest.raises(ValueError, match="multiples of 32"):
-        YOLODetector.from_preset("n")(torch.zeros(1, 3, 50, 64))
+        RTMDet(0.167, 0.125)(torch.zeros(1, 3, 50, 64))
 
 
-def test_backbone_weights_roundtrip(tmp_path):
-    source = YOLODetector.from_preset("n")
+def randomized(net: RTMDet, seed: int = 0) -> RTMDet:
+    """``net`` in eval mode with a random BatchNorm affine and the running statistics of a random batch, so that
+    every tensor differs from its init and the outputs depend on the input."""
+    generator = torch.Generator().manual_seed(seed)
+    norms = [m for m in net.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None  # a cumulative average: one batch gives that batch's statistics
+        m.weight.data.uniform_(0.5, 1.5, generator=generator)
+        m.bias.data.uniform_(-0.2, 0.2, generator=generator)
+    with torch.no_grad():
+        net.train()(torch.randint(0, 256, (2, 3, 64, 96), generator=generator).float())
+    for m in norms:
+        m.momentum = 0.1
+    return net.eval()
+
+
+def to_mmdet_key(key: str) -> str:
+    for prefix, ours in MMDET_KEY_MAP:
+        if key.startswith(ours):
+            return prefix + key[len(ours) :]
+    raise AssertionError(key)
+
+
+def save_as_mmdet(path: Path, net: RTMDet, drop: tuple[str, ...] = (), **extra: torch.Tensor) -> Path:
+    """``net`` as mmdet publishes an RTMDet: mmdet's key names, a stem for BGR input, numpy arrays in meta."""
+    state = {to_mmdet_key(k): v[:, [2, 1, 0]] if k == STEM_KEY else v for k, v in net.state_dict().items()}
+    state = {k: v for k, v in state.items() if k not in drop} | extra
+    meta = {"dataset_meta": {"classes": ("person",) * 80, "palette": np.zeros((80, 3), np.uint8)}, "seed": np.int64(0)}
+    torch.save({"meta": meta, "state_dict": state}, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def coco_net() -> RTMDet:
+    return randomized(RTMDet(0.167, 0.125, num_classes=80))
+
+
+def test_mmdet_key_map():
+    assert map_mmdet_key("bbox_head.rtm_cls.0.weight") == "head.cls_preds.0.weight"
+    assert map_mmdet_key("bbox_head.rtm_reg.2.bias") == "head.reg_preds.2.bias"
+    assert map_mmdet_key("bbox_head.cls_convs.1.0.bn.running_var") == "head.cls_convs.1.0.bn.running_var"
+    assert map_mmdet_key("module.backbone.stem.0.conv.weight") == "backbone.stem.0.conv.weight"
+    assert map_mmdet_key("neck.out_convs.0.conv.weight") == "neck.out_convs.0.conv.weight"
+    assert map_mmdet_key("data_preprocessor.mean") is None
+    assert map_mmdet_key("ema.steps") == "ema.steps"  # unknown: kept, so that it is reported as unexpected
+
+
+def test_load_mmdet_weights_all_classes(tmp_path, coco_net):
+    path = save_as_mmdet(tmp_path / "rtmdet.pth", coco_net, **{"data_preprocessor.mean": torch.zeros(3, 1, 1)})
+    net = RTMDet(0.167, 0.125, num_classes=80)
+    origin = load_mmdet_weights(net, path, class_rows=None)
+    assert origin["head.cls_preds.0.weight"] == "bbox_head.rtm_cls.0.weight" and "data_preprocessor.mean" not in origin
+    for key, value in coco_net.state_dict().items():
+        assert torch.equal(net.state_dict()[key], value), key
+
+
+def test_bgr_stem_permutation_is_exact(tmp_path, coco_net):
+    """The loaded network on RGB pixels computes what the checkpoint's network computes on BGR ones (in float64,
+    where rounding does not hide a difference)."""
+    path = save_as_mmdet(tmp_path / "rtmdet.pth", coco_net)
+    rgb_net = RTMDet(0.167, 0.125, num_classes=80)
+    load_mmdet_weights(rgb_net, path, class_rows=None)
+    bgr_net = RTMDet(0.167, 0.125, num_classes=80)
+    state = torch.load(path, weights_only=False)["state_dict"]
+    bgr_net.load_state_dict({map_mmdet_key(k): v for k, v in state.items()})
+    bgr_net.pixel_mean, bgr_net.pixel_std = bgr_net.pixel_mean.flip(1), bgr_net.pixel_std.flip(1)
+    rgb_net, bgr_net = rgb_net.double().eval(), bgr_net.double().eval()
+    image = torch.randint(0, 256, (1, 3, 64, 96), generator=torch.Generator().manual_seed(0)).double()
+    with torch.no_grad():
+        ours, theirs, swapped = rgb_net(image), bgr_net(image.flip(1)), bgr_net(image)
+    torch.testing.assert_close(ours.cls_logits, theirs.cls_logits, rtol=0, atol=1e-9)
+    torch.testing.assert_close(ours.boxes, theirs.boxes, rtol=0, atol=1e-9)
+    assert (swapped.cls_logits - theirs.cls_logits).abs().max() > 1.0  # the channel order does matter
+
+
+def test_load_mmdet_weights_keeps_the_person_row(tmp_path, coco_net):
+    path = save_as_mmdet(tmp_path / "rtmdet.pth", coco_net)
+    person = RTMDet(0.167, 0.125)
+    load_mmdet_weights(person, path)
+    for i in range(3):
+        head = coco_net.head.cls_preds[i]
+        assert torch.equal(person.head.cls_preds[i].weight, head.weight[:1])
+        assert torch.equal(person.head.cls_preds[i].bias, head.bias[:1])
+    two = RTMDet(0.167, 0.125, num_classes=2)
+    load_mmdet_weights(two, path, class_rows=(2, 0))
+    assert torch.equal(two.head.cls_preds[1].bias, coco_net.head.cls_preds[1].bias[[2, 0]])
+    with pytest.raises(ValueError, match=r"bbox_head\.rtm_cls\.0\.weight: class_rows \[80\]"):
+        load_mmdet_weights(person, path, class_rows=(80,))
+    with pytest.raises(ValueError, match=r"head\.cls_preds\.0\.weight \(model \[1, 32, 1, 1\], checkpoint \[80, 32"):
+        load_mmdet_weights(person, path, class_rows=None)
+
+
+def test_load_mmdet_weights_names_what_does_not_fit(tmp_path, coco_net):
+    net = RTMDet(0.167, 0.125)
+    missing = save_as_mmdet(tmp_path / "missing.pth", coco_net, drop=("bbox_head.rtm_reg.1.bias",))
+    with pytest.raises(ValueError, match=r"missing\.pth.*1 model keys missing.*head\.reg_preds\.1\.bias"):
+        load_mmdet_weights(net, missing)
+    extra = save_as_mmdet(tmp_path / "extra.pth", coco_net, **{"bbox_head.rtm_obj.0.weight": torch.zeros(1)})
+    with pytest.raises(ValueError, match=r"1 checkpoint keys the model does not have: head\.rtm_obj\.0\.weight"):
+        load_mmdet_weights(net, extra)
+    wider = save_as_mmdet(tmp_path / "wider.pth", RTMDet(0.167, 0.25, num_classes=80))
+    shapes = r"keys of another shape: backbone\.stage1\.0\.bn\.bias \(model \[16\], checkpoint \[32\]\)"
+    with pytest.raises(ValueError, match=rf"wider\.pth.*{shapes}"):
+        load_mmdet_weights(net, wider)
+    with pytest.raises(FileNotFoundError, match="never downloaded"):
+        load_mmdet_weights(net, tmp_path / "absent.pth")
+
+
+def test_backbone_weights_roundtrip_and_mismatches(tmp_path):
+    source = randomized(RTMDet(0.167, 0.125))
     path = tmp_path / "backbone.pth"
     torch.save({"state_dict": {f"backbone.{k}": v for k, v in source.backbone.state_dict().items()}}, path)
-    loaded = YOLODetector.from_preset("n", backbone_weights=path)
+    loaded = RTMDet(0.167, 0.125, backbone_weights=path)
     for (name, a), b in zip(source.backbone.state_dict().items(), loaded.backbone.state_dict().values(), strict=True):
         assert torch.equal(a, b), name
     with pytest.raises(FileNotFoundError, match="never downloaded"):
-        YOLODetector.from_preset("n", backbone_weights=tmp_path / "missing.pth")
+        RTMDet(0.167, 0.125, backbone_weights=tmp_path / "missing.pth")
+    wider = tmp_path / "wider.pth"
+    torch.save(CSPNeXt(deepen_factor=0.167, widen_factor=0.25).state_dict(), wider)
+    shapes = r"keys of another shape: stage1\.0\.bn\.bias \(model \[16\], checkpoint \[32\]\)"
+    with pytest.raises(ValueError, match=rf"wider\.pth.*{shapes}"):
+        RTMDet(0.167, 0.125, backbone_weights=wider)
+    deeper = tmp_path / "deeper.pth"
+    torch.save(CSPNeXt(deepen_factor=0.33, widen_factor=0.125).state_dict(), deeper)
+    with pytest.raises(ValueError, match=r"deeper\.pth.*checkpoint keys the model does not have: stage2\.1\.blocks\.1"):
+        RTMDet(0.167, 0.125, backbone_weights=deeper)
+
+
+def test_backbone_of_an_mmdet_detector_is_read_as_bgr(tmp_path, coco_net):
+    path = save_as_mmdet(tmp_path / "rtmdet.pth", coco_net)
+    net = RTMDet(0.167, 0.125, backbone_weights=path)
+    for key, value in coco_net.backbone.state_dict().items():
+        assert torch.equal(net.backbone.state_dict()[key], value), key
 
 
 # --- assigner and losses ---------------------------------------------------------------------------------
@@ -242,6 +388,18 @@ def test_ignore_regions_remove_background_loss():
     assert float(plain) > 1 and float(ignored) == 0
 
 
+def test_inverted_predictions_get_no_quality_and_no_box_loss():
+    """Raw distances (RTMDet-tiny/s) can invert a box: it overlaps nothing, so its target and weight are 0."""
+    points, strides = grid_points()
+    gt = torch.tensor([12.0, 12.0, 36.0, 44.0])
+    inverted = torch.cat([points + 3, points - 3], -1)[None]  # x1 > x2 and y1 > y2 around every point
+    out = DetectorOutput(torch.zeros(1, len(points), 1), inverted, points, strides)
+    losses = DetectionLoss()(
+        out, gt[None, None], torch.zeros(1, 1, dtype=torch.long), torch.ones(1, 1, dtype=torch.bool)
+    )
+    assert int(losses["num_fg"]) > 0 and float(losses["loss_box"]) == 0 and torch.isfinite(losses["loss"])
+
+
 # --- the visible-fraction rule, the cache and the datasets ---------------------------------------------
 
 
@@ -357,9 +515,13 @@ def test_postprocess_nms_and_threshold():
     ((kept, scores, labels),) = postprocess(logits, boxes, score_threshold=0.01, iou_threshold=0.5)
     assert kept.tolist() == [[0, 0, 10, 10], [50, 50, 60, 60]]
     assert scores.tolist() == pytest.approx([0.9, 0.7])
+    # Boxes without area (an inverted regression) are dropped, as mmdet's min_bbox_size=0 does.
+    flat = torch.tensor([[[0.0, 0, 10, 10], [30, 30, 20, 40], [50, 50, 60, 50]]])
+    ((kept, _, _),) = postprocess(torch.full((1, 3, 1), 3.0), flat, score_threshold=0.01)
+    assert kept.tolist() == [[0, 0, 10, 10]]
 
 
-class FixedBoxNet(YOLODetector):
+class FixedBoxNet(RTMDet):
     """Predicts one confident box [8, 8, 40, 72] in network-input pixels, whatever the image."""
 
     def forward(self, images):

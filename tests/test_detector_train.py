@@ -13,12 +13,12 @@ import torch
 
 from synloc_exp.evaluation import BOX_KEYS
 from synloc_exp.inference.detector import detect, load_detector
-from synloc_exp.models.detector import YOLODetector
+from synloc_exp.models.rtmdet import RTMDet
 from synloc_exp.orchestration.config import compose
 from synloc_exp.training.detector.data import DetectorDataModule
 from synloc_exp.training.detector.module import DetectorModule
 from synloc_exp.training.optim import warmup_cosine
-from test_detector import make_fake_dataset  # tests/ is on sys.path under pytest
+from test_detector import make_fake_dataset, randomized, save_as_mmdet  # tests/ is on sys.path under pytest
 
 CONF = Path(__file__).resolve().parents[1] / "conf" / "detector"
 
@@ -58,7 +58,7 @@ def test_smoke_training_lowers_the_loss(fake_root, tmp_path):
         seed=0,
     )
     module = DetectorModule(
-        YOLODetector(0.167, 0.125),
+        RTMDet(0.167, 0.125, exp_on_reg=True),  # trained from scratch as the demo's (conf/detector/default.yaml)
         partial(torch.optim.AdamW, lr=4e-3),
         partial(warmup_cosine, warmup_steps=5, min_lr_ratio=0.05),
         ema_momentum=0.05,
@@ -166,9 +166,26 @@ def test_detector_configs_compose_and_build(name):
     net = instantiate(detector.net)
     module = instantiate(detector.module, net=net, _convert_="all")
     assert isinstance(module, DetectorModule)
-    if name == "yolo_l":
-        assert 22e6 < net.num_parameters() < 28e6
+    assert detector.init_checkpoint is None
+    if name.startswith("rtmdet_"):  # mmdet's sizes, with the paper's recipe
+        assert net.config == RTMDet.from_preset(name.removeprefix("rtmdet_")).config
         assert detector.epochs == 20 and detector.input_size == 1280
+    if name == "rtmdet_m":
+        assert 24.5e6 < net.num_parameters() < 24.8e6  # the paper's YOLO26-L class (24.8M fused)
+
+
+def test_detector_starts_from_init_checkpoint(tmp_path):
+    """``detector.init_checkpoint`` (a local mmdet RTMDet checkpoint) fills the network before training."""
+    from hydra.utils import instantiate
+
+    from synloc_exp.orchestration.models import build_module
+
+    source = randomized(instantiate(compose([]).detector.net, num_classes=80))
+    path = save_as_mmdet(tmp_path / "rtmdet_coco.pth", source)
+    module = build_module(compose([f"detector.init_checkpoint={path}"]), "detector")
+    for key, value in module.net.state_dict().items():
+        expected = source.state_dict()[key]
+        assert torch.equal(value, expected[:1] if key.startswith("head.cls_preds.") else expected), key
 
 
 def test_train_detector_model_depends_on_the_seed_alone(fake_root, tmp_path, assert_seeded_by_config):

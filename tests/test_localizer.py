@@ -219,11 +219,11 @@ def test_unknown_strategy_is_rejected():
 def test_tiny_untrained_models_end_to_end_give_scoreable_results(dataset, strategy):
     import torch
 
-    from synloc_exp.models.detector import YOLODetector
+    from synloc_exp.models.rtmdet import RTMDet
     from synloc_exp.models.rtmpose import RTMPose
 
     torch.manual_seed(0)
-    detector = YOLODetector(deepen_factor=0.167, widen_factor=0.125, num_classes=1)
+    detector = RTMDet(deepen_factor=0.167, widen_factor=0.125, num_classes=1)
     pose = RTMPose(deepen_factor=0.167, widen_factor=0.125, input_size=(32, 64), hidden_dims=32, s=16)
     settings = TilingSettings(
         strategy=strategy, slice_size=SLICE, overlap=0.2, coarse_score=0.0, score_threshold=0.0, max_detections=20

@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch import nn
 
-from synloc_exp.models.detector import YOLODetector
+from synloc_exp.models.rtmdet import RTMDet
 from synloc_exp.models.rtmpose import RTMPose
 from synloc_exp.training.detector.module import DetectorModule
 from synloc_exp.training.ema import ExpMomentumEMA
@@ -64,11 +64,11 @@ def test_ema_rejects_a_bad_momentum():
 
 
 def test_both_modules_use_the_one_ema():
-    detector = DetectorModule(YOLODetector(0.167, 0.125), torch.optim.AdamW)
+    detector = DetectorModule(RTMDet(0.167, 0.125), torch.optim.AdamW)
     pose = PoseModule(_pose_net(), torch.optim.AdamW)
     assert isinstance(detector.ema, ExpMomentumEMA) and isinstance(pose.ema, ExpMomentumEMA)
     assert detector.inference_net is detector.ema.average and pose.inference_net is pose.ema.average
-    no_ema = DetectorModule(YOLODetector(0.167, 0.125), torch.optim.AdamW, ema_momentum=None)
+    no_ema = DetectorModule(RTMDet(0.167, 0.125), torch.optim.AdamW, ema_momentum=None)
     assert no_ema.ema is None and no_ema.inference_net is no_ema.net
 
 

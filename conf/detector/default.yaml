@@ -1,8 +1,8 @@
-# The CPU demo recipe (the group default): YOLO-n at input 320 on the synthetic 960x540 frames, either the
+# The CPU demo recipe (the group default): a small RTMDet at input 320 on the synthetic 960x540 frames, either the
 # 320-px SAHI crops (slice 320, overlap 0.2: 8 per frame) or the whole frame downsampled 3x, trained from
 # scratch on two cores. A short warm-up and a fast EMA suit the short run.
-defaults: [yolo_n, _self_]
-name: demo_yolo_n
+defaults: [rtmdet_tiny, _self_]
+name: demo_rtmdet
 input_size: 320
 # Epochs per training domain. A frame gives 8 SAHI crops, each as costly as a whole letterboxed frame, so the
 # crop detector gets fewer epochs: 6 (900 steps of 16) against 24 full-frame ones (456 steps), to keep the
@@ -12,6 +12,15 @@ epochs_by_domain:
   sahi_crops: 6
 epochs: ${.epochs_by_domain.${.train_domain}}
 batch_size: 16
+
+net:
+  # RTMDet-tiny's depth at two thirds of its width (widen 0.25 against 0.375: 2.17M parameters, neck and head
+  # 64 wide), as cheap per step on two cores as the demo's earlier detector; no mmdet checkpoint has this size.
+  widen_factor: 0.25
+  # Trained from scratch, raw distances start about a pixel wide: their IoU-weighted box loss (mmdet's) is then
+  # near zero and the regression barely starts in a short run. Through exp every box starts two strides wide,
+  # as in RTMDet-m/l/x.
+  exp_on_reg: true
 
 module:
   optimizer:

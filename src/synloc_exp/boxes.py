@@ -69,12 +69,15 @@ def postprocess(
     """Dense predictions -> per image (boxes (N, 4) xyxy, scores (N,), labels (N,)), N <= max_detections.
 
     cls_logits (B, A, C), boxes (B, A, 4) in network-input pixels. Each anchor keeps its best class; the
-    ``pre_nms_topk`` best anchors above ``score_threshold`` go through class-wise NMS.
+    ``pre_nms_topk`` best anchors above ``score_threshold`` go through class-wise NMS. Boxes without area (a
+    regression that is not kept positive, RTMDet-tiny/s, can invert them) are dropped, as mmdet's
+    ``min_bbox_size=0`` does.
     """
     scores_all, labels_all = cls_logits.float().sigmoid().max(-1)
     out = []
     for scores, labels, image_boxes in zip(scores_all, labels_all, boxes.float(), strict=True):
-        keep = scores > score_threshold
+        width, height = (image_boxes[:, 2:] - image_boxes[:, :2]).unbind(-1)
+        keep = (scores > score_threshold) & (width > 0) & (height > 0)
         scores, labels, image_boxes = scores[keep], labels[keep], image_boxes[keep]
         if scores.numel() > pre_nms_topk:
             top = scores.topk(pre_nms_topk).indices

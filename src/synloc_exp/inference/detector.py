@@ -15,13 +15,13 @@ from torch import nn
 
 from synloc_exp.boxes import letterbox, postprocess
 from synloc_exp.inference.checkpoints import read_network
-from synloc_exp.models.detector import YOLODetector
+from synloc_exp.models.rtmdet import RTMDet
 
 
-def _net(model: nn.Module) -> YOLODetector:
+def _net(model: nn.Module) -> RTMDet:
     net = getattr(model, "net", model)
-    if not isinstance(net, YOLODetector):
-        raise TypeError(f"detect expects a YOLODetector or a module with .net, got {type(model).__name__}")
+    if not isinstance(net, RTMDet):
+        raise TypeError(f"detect expects an RTMDet or a module with .net, got {type(model).__name__}")
     return net
 
 
@@ -39,7 +39,7 @@ def detect(
     """Run the detector on many images or crops of any sizes; one forward pass per chunk of ``batch_size``.
 
     Args:
-        model: a ``YOLODetector`` (or a ``DetectorModule``); put in eval mode here.
+        model: an ``RTMDet`` (or a ``DetectorModule``); put in eval mode here.
         images_or_crops: (H_i, W_i, 3) uint8 RGB arrays.
         input_size: letterbox size (a multiple of 32).
         device: where to run; default the model's device.
@@ -65,10 +65,10 @@ def detect(
     return results
 
 
-def load_detector(checkpoint: str | os.PathLike, map_location: str | torch.device = "cpu") -> YOLODetector:
+def load_detector(checkpoint: str | os.PathLike, map_location: str | torch.device = "cpu") -> RTMDet:
     """The network of a ``DetectorModule`` Lightning checkpoint (its ``detector_net`` config + weights),
     in eval mode. Takes the EMA weights when the module kept an EMA."""
     config, state = read_network(checkpoint, "detector_net", "detector", map_location=map_location, weights_only=False)
-    net = YOLODetector(**config)
+    net = RTMDet(**config)
     net.load_state_dict(state)
     return net.eval()

@@ -143,7 +143,7 @@ def bbox_bottom_centre(boxes: np.ndarray) -> np.ndarray:
 class Localizer:
     """Runs one tiling strategy with a detector, the pose model on every box, and ray casting.
 
-    ``detector`` is a ``YOLODetector`` (None for ``gt``); ``pose`` the pose network (None for the
+    ``detector`` is an ``RTMDet`` (None for ``gt``); ``pose`` the pose network (None for the
     ``bbox_bottom`` position, which needs no keypoints); ``pose_decode`` and ``pose_decode_beta`` how its
     keypoints are read from the logits (``pose.inference`` in the config).
     """

@@ -1,12 +1,15 @@
 """Networks, plain PyTorch (no Hydra, no Lightning): the CSPNeXt backbone, the RTMPose head (RTMCC, SimCC
-codec and loss), the detector network, and the loader of mmpose checkpoints.
+codec and loss), the detector network, the loader of mmpose checkpoints and the safe checkpoint reader it uses.
 
 May import :mod:`synloc_exp.io` only.
 """
 
+from synloc_exp.models.checkpoint_io import StateDictMismatch, check_state_dict
+from synloc_exp.models.convert_mmpose import load_mmpose_weights
 from synloc_exp.models.cspnext import PRESETS as CSPNEXT_PRESETS
 from synloc_exp.models.cspnext import CSPNeXt
 from synloc_exp.models.rtmcc import RTMCCBlock, RTMCCHead, ScaleNorm
+from synloc_exp.models.rtmdet import RTMDet, load_mmdet_weights
 from synloc_exp.models.rtmpose import RTMPose
 from synloc_exp.models.simcc import KLDiscretLoss, SimCCCodec, flip_average, simcc_sigma
 
@@ -16,9 +19,14 @@ __all__ = [
     "KLDiscretLoss",
     "RTMCCBlock",
     "RTMCCHead",
+    "RTMDet",
     "RTMPose",
     "ScaleNorm",
     "SimCCCodec",
+    "StateDictMismatch",
+    "check_state_dict",
     "flip_average",
+    "load_mmdet_weights",
+    "load_mmpose_weights",
     "simcc_sigma",
 ]

@@ -48,8 +48,8 @@ PRESETS: dict[str, tuple[float, float]] = {
 }
 
 # mmpose's RTMPose and mmdet's RTMDet configs build every BatchNorm as ``SyncBN`` with PyTorch's defaults
-# (checked against mmpose 1.3.2 and mmdet 3.3.0 in tests/upstream); mmyolo's 0.03 / 1e-3 would change what a
-# published checkpoint computes.
+# (checked against mmpose 1.3.2 and mmdet 3.3.0 in tests/test_upstream_*.py); mmyolo's 0.03 / 1e-3 would
+# change what a published checkpoint computes.
 BN_MOMENTUM = 0.1
 BN_EPS = 1e-5
 

@@ -4,6 +4,13 @@ The classification target of a positive anchor is its assignment quality (an IoU
 see ``assigner``), 0 for background, so the predicted score ranks boxes by how well they are localized:
 what COCO AP rewards and what NMS keeps. Both terms are normalized by the sum of those soft targets, so the
 loss scale does not depend on how many people a batch holds.
+
+The box loss of a positive is weighted by its soft target, as mmdet's RTMDet weights its GIoU loss by the
+assignment metric. RTMDet-tiny/s regress raw distances, so a predicted box may be inverted (x2 < x1), at
+initialization above all: its IoU with every box is 0 (:func:`~synloc_exp.training.detector.assigner.pairwise_box_iou`
+clamps its area), so it gets no quality target and no box-loss weight: the IoU-family losses, not meant for
+inverted boxes, count for nothing there. Trained from scratch, such boxes start about a pixel wide and the
+regression starts slowly; the CPU demo regresses through exp (``exp_on_reg``) for that reason.
 """
 
 from __future__ import annotations
@@ -12,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torchvision.ops import complete_box_iou_loss, distance_box_iou_loss, generalized_box_iou_loss
 
-from synloc_exp.models.detector import DetectorOutput
+from synloc_exp.models.rtmdet import DetectorOutput
 from synloc_exp.training.detector.assigner import Assignment, TaskAlignedAssigner
 
 BOX_LOSSES = {

@@ -11,7 +11,7 @@ import torch
 
 from synloc_exp.boxes import postprocess
 from synloc_exp.evaluation import evaluate_boxes
-from synloc_exp.models.detector import YOLODetector
+from synloc_exp.models.rtmdet import RTMDet
 from synloc_exp.training.detector.data import coco_ground_truth
 from synloc_exp.training.detector.loss import DetectionLoss
 from synloc_exp.training.distributed import gather_objects
@@ -22,7 +22,7 @@ log = logging.getLogger(__name__)
 
 
 class DetectorModule(L.LightningModule):
-    """Train and evaluate a ``YOLODetector``.
+    """Train and evaluate an ``RTMDet``.
 
     Args:
         net: the network.
@@ -42,7 +42,7 @@ class DetectorModule(L.LightningModule):
 
     def __init__(
         self,
-        net: YOLODetector,
+        net: RTMDet,
         optimizer: Callable[[Iterable], torch.optim.Optimizer],
         scheduler: Callable[..., torch.optim.lr_scheduler.LRScheduler] | None = None,
         loss: DetectionLoss | None = None,
@@ -63,10 +63,10 @@ class DetectorModule(L.LightningModule):
         self.ema = ExpMomentumEMA(net, ema_momentum, ema_gamma) if ema_momentum is not None else None
         self._eval_images: list[dict[str, Any]] = []
         self._eval_detections: list[dict[str, Any]] = []
-        log.info("YOLODetector: %.2fM parameters", net.num_parameters() / 1e6)
+        log.info("RTMDet: %.2fM parameters", net.num_parameters() / 1e6)
 
     @property
-    def inference_net(self) -> YOLODetector:
+    def inference_net(self) -> RTMDet:
         """The weights evaluated and exported: the EMA when enabled."""
         return self.ema.average if self.ema is not None else self.net
 

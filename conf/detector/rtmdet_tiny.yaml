@@ -1,22 +1,29 @@
-# YOLO-n: CSPNeXt backbone + PAN neck + decoupled anchor-free head at (deepen, widen) = (0.167, 0.25), 2.3M
-# parameters. This file holds the paper's recipe (fine-tuning 20 epochs at input 1280, batch 16, AdamW with
-# warm-up and cosine, EMA of the weights, flip / scale / colour augmentations); the other sizes inherit it
-# and change the network only, and `default` (the CPU demo) shortens it.
-name: yolo_n
+# RTMDet-tiny (mmdet's rtmdet_tiny_8xb32-300e_coco: CSPNeXt backbone, CSPNeXtPAFPN neck, RTMDetSepBNHead) at
+# (deepen, widen) = (0.167, 0.375), 4.87M parameters with one class. This file holds the paper's recipe
+# (fine-tuning 20 epochs at input 1280, batch 16, AdamW with warm-up and cosine, EMA of the weights, flip /
+# scale / colour augmentations); the other sizes inherit it and change the network only, and `default` (the CPU
+# demo) shortens it.
+name: rtmdet_tiny
 train_domain: sahi_crops   # sahi_crops: the fixed SAHI-grid windows of each frame (grid.*); full: whole frames
 input_size: 1280           # letterbox side, a multiple of 32
 epochs: 20
 batch_size: 16
 monitor: val/AP
 monitor_mode: max
+# A local mmdet RTMDet COCO checkpoint (.pth) of this size to start from, its person row as the one class;
+# nothing is downloaded.
+init_checkpoint: null
 
 net:
-  _target_: synloc_exp.models.detector.YOLODetector
+  _target_: synloc_exp.models.rtmdet.RTMDet
   deepen_factor: 0.167
-  widen_factor: 0.25
+  widen_factor: 0.375
   num_classes: 1
-  neck_channels: null      # null: int(256 * widen_factor)
+  neck_channels: null      # null: int(256 * widen_factor), as in every RTMDet size
+  num_csp_blocks: null     # CSP blocks per neck layer; null: max(round(3 * deepen_factor), 1), as in every size
+  feat_channels: null      # head tower width; null: neck_channels
   stacked_convs: 2
+  exp_on_reg: false        # distances regressed raw (RTMDet-tiny, s) or through exp (m, l, x)
   backbone_weights: null   # a local CSPNeXt checkpoint (mmdet keys, `backbone.` prefix ok); never downloaded
 
 module:
