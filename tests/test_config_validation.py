@@ -10,6 +10,7 @@ from synloc_exp.inference.localizer import POSITIONS
 from synloc_exp.orchestration.config import compose
 from synloc_exp.orchestration.paths import config_dir
 from synloc_exp.orchestration.validation import RULES, ConfigError, config_problems, validate_config
+from synloc_exp.orchestration.weights import PUBLISHED
 
 EXPERIMENTS = sorted(p.stem for p in (config_dir() / "experiment").glob("*.yaml"))
 SCALES = sorted(p.stem for p in (config_dir() / "scale").glob("*.yaml"))
@@ -168,8 +169,10 @@ def test_every_rule_names_a_key_of_some_shipped_config():
 
 @pytest.mark.parametrize("scale", SCALES)
 @pytest.mark.parametrize("name", EXPERIMENTS)
-def test_every_shipped_experiment_validates_at_every_scale(name, scale):
-    validate_config(compose([f"+experiment={name}", f"scale={scale}"]))
+def test_every_shipped_experiment_validates_at_every_scale(name, scale, tmp_path):
+    for weights in PUBLISHED.values():  # the starting weights scale=paper names, as task=fetch_weights leaves them
+        (tmp_path / weights.file_name).touch()
+    validate_config(compose([f"+experiment={name}", f"scale={scale}", f"paths.weights_dir={tmp_path}"]))
 
 
 @pytest.mark.parametrize("task", TASKS)

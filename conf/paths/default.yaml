@@ -3,6 +3,8 @@
 root: ${synloc_root:}
 data_dir: ${.root}/data
 cache_dir: ${.root}/cache
+# Published starting weights (task=fetch_weights downloads them here; nothing is downloaded implicitly).
+weights_dir: ${.root}/weights
 outputs_dir: ${.root}/outputs
 output_dir: ${hydra:runtime.output_dir}
 tracking_uri: ${synloc_tracking_uri:${.root}}

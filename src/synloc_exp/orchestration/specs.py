@@ -15,6 +15,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from synloc_exp.data.sources import data_root
+from synloc_exp.io import sha256_file
 from synloc_exp.orchestration.stages import StageResult
 from synloc_exp.training.trainer import trainer_config
 
@@ -33,8 +34,9 @@ NOT_RESULT = {
 # What the stages read of the `data` node besides the split files (whose content is in their fingerprints):
 # the pixel scale the frames are read at.
 DATA_READING = ("scale",)
-# Bumped when a stage's outputs change meaning, so every cached stage of that name is rebuilt.
-STAGE_FORMAT = {"train_detector": 1, "train_pose": 1, "detect": 1, "localize": 1}
+# Bumped when a stage's outputs change meaning (or its code computes another result from the same config), so
+# every cached stage of that name is rebuilt. 2: BatchNorm as mmpose / mmdet build it, and the RTMDet network.
+STAGE_FORMAT = {"train_detector": 2, "train_pose": 2, "detect": 1, "localize": 1}
 
 
 def plain(node) -> Any:
@@ -101,7 +103,7 @@ def task_reads_no_data(cfg: DictConfig) -> bool:
     task = cfg.task
     if "data" not in cfg:  # a config built by hand (a notebook, a test) that names no data
         return True
-    return task.name == "convert_scenes" or (task.name == "evaluate" and task.get("gt") is not None)
+    return task.name in ("convert_scenes", "fetch_weights") or (task.name == "evaluate" and task.get("gt") is not None)
 
 
 def _data(cfg: DictConfig) -> dict:
@@ -113,6 +115,11 @@ def model_spec(cfg: DictConfig, model: str, fingerprints: Mapping[str, str]) -> 
     settings and fingerprints, the seed, and the SAHI grid when the detector trains on crops."""
     node = without(cfg[model], NOT_RESULT["model"])
     node.pop("trainer", None)
+    start = node.get("init_checkpoint")
+    if start is not None and Path(str(start)).is_file():
+        # The starting weights count by content: a moved checkout keeps the key, another file changes it. (A
+        # missing file fails in validation, before any key is needed.)
+        node["init_checkpoint"] = {"sha256": sha256_file(str(start))}
     trainer = plain(trainer_config(cfg, cfg[model]))
     spec = {
         "format": STAGE_FORMAT[f"train_{model}"],

@@ -6,6 +6,10 @@ formatting error, ``detector.epochs=abc`` inside Lightning. :data:`RULES` states
 :func:`validate_config` raises one :class:`ConfigError` listing every key that breaks its rule, e.g.
 ``config key 'tiling.delta': expected a non-negative number, got -5``. A key missing from the config (a task
 without that group) is not checked. The choices are the constants of the code that reads the key.
+
+A model a task trains (:func:`trained_models`) that starts from published weights needs that file before any
+work: a missing ``<model>.init_checkpoint`` is reported with the model-zoo page and the ``task=fetch_weights``
+command that downloads it (:mod:`~synloc_exp.orchestration.weights`).
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import contextlib
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
+from pathlib import Path
 from typing import Any, get_args
 
 from lightning.fabric.plugins.precision.precision import _PRECISION_INPUT
@@ -23,6 +28,8 @@ from omegaconf.errors import MissingMandatoryValue
 from synloc_exp.inference.localizer import POSITIONS, SCORE_MODES, STRATEGIES, TilingSettings
 from synloc_exp.models.rtmpose import STAGE_OF_STRIDE
 from synloc_exp.models.simcc import DECODE_MODES
+from synloc_exp.orchestration.specs import needs_detector, needs_pose
+from synloc_exp.orchestration.weights import INIT_KEY, missing_message
 from synloc_exp.tiling import MERGE_METHODS, MERGE_METRICS
 from synloc_exp.training.detector.data import DOMAINS
 
@@ -121,6 +128,7 @@ def _torch_device(value) -> bool:
 
 NULL = Check("null", lambda v: v is None)
 BOOL = Check("true or false", lambda v: isinstance(v, bool))
+PATH = Check("a file path", lambda v: isinstance(v, str) and v != "")
 PROBABILITY = number(0, 1)
 RATIO = number(0, 1, high_open=True)
 POSITIVE_INT = integer(1)
@@ -162,10 +170,13 @@ RULES: dict[str, Check] = {
     "detector.trainer.max_epochs": POSITIVE_INT,
     "detector.inference.nms_iou_threshold": PROBABILITY,
     "detector.inference.max_detections": POSITIVE_INT,
+    "detector.init_checkpoint": PATH | NULL,
     # The pose model: RTMPose builds for sides that are multiples of 16 (mmpose ships multiples of 32).
     "pose.input_size": pair(integer(1, multiple_of=16)),
     "pose.sigma": pair(number(0, low_open=True)) | NULL,
     "pose.num_threads": POSITIVE_INT | NULL,
+    "pose.init_checkpoint": PATH | NULL,
+    "pose.init_input_size": pair(integer(1, multiple_of=32)) | NULL,  # the loader maps stride-32 features
     "pose.net.feature_stride": one_of(sorted(STAGE_OF_STRIDE)),
     "pose.inference.decode": one_of(DECODE_MODES),
     "pose.inference.decode_beta": number(0, low_open=True),
@@ -229,8 +240,40 @@ def config_problems(cfg: DictConfig) -> list[str]:
     return problems
 
 
+def trained_models(cfg: DictConfig) -> list[str]:
+    """The models (``detector``, ``pose``) the task trains, or may train through the stage cache: the training
+    tasks their own, an experiment every model it needs, ``localize`` the same unless given every checkpoint it
+    needs (as :func:`~synloc_exp.tasks.localize.checkpoints` does)."""
+    task = cfg.get("task")
+    name = task.get("name") if isinstance(task, DictConfig) else None
+    if name in ("train_detector", "train_pose"):
+        return [name.removeprefix("train_")]
+    if name not in ("experiment", "localize"):
+        return []
+    needed = [model for model, needs in (("detector", needs_detector), ("pose", needs_pose)) if needs(cfg)]
+    if name == "localize" and all(task.get(f"{model}_checkpoint") for model in needed):
+        return []
+    return needed
+
+
+def weights_problems(cfg: DictConfig) -> list[str]:
+    """One line per model the task trains whose ``init_checkpoint`` names a file that does not exist."""
+    problems = []
+    for model in trained_models(cfg):
+        path = cfg[model].get(INIT_KEY)
+        if isinstance(path, str) and path and not Path(path).is_file():
+            problems.append(
+                missing_message(f"{model}.{INIT_KEY}", Path(path), OmegaConf.select(cfg, "paths.weights_dir"))
+            )
+    return problems
+
+
 def validate_config(cfg: DictConfig) -> None:
-    """Raise :class:`ConfigError` naming every bad key, its value and what it allows; None when all is well."""
+    """Raise :class:`ConfigError` naming every bad key, its value and what it allows, and every missing starting
+    weights file; None when all is well."""
     problems = config_problems(cfg)
+    # A value this check reads that cannot be resolved (the tiling, the pipeline, a path) is a line above already.
+    with contextlib.suppress(Exception):
+        problems += weights_problems(cfg)
     if problems:
         raise ConfigError(problems)
