@@ -16,7 +16,7 @@ import torch
 
 from synloc_exp.models import RTMDet, load_mmdet_weights
 from synloc_exp.models.rtmdet import PIXEL_MEAN, PIXEL_STD, PRESETS, STEM_KEY
-from upstream_env import requires_upstream, run_upstream
+from upstream_env import relative_error, requires_upstream, run_upstream
 
 pytestmark = [pytest.mark.upstream, requires_upstream]
 
@@ -32,11 +32,6 @@ def reference(tmp_path_factory):
     yield out
     for checkpoint in out.glob("*.pth"):  # 0.75 GB for the five sizes
         checkpoint.unlink()
-
-
-def relative_error(ours: torch.Tensor, theirs: np.ndarray) -> float:
-    theirs = torch.from_numpy(theirs).to(ours.dtype)
-    return float((ours - theirs).abs().max() / theirs.abs().max())
 
 
 def image_tensor(reference) -> torch.Tensor:
@@ -65,8 +60,9 @@ def test_loaded_rtmdet_reproduces_mmdet(reference, size):
     with torch.no_grad():
         out = net(image)
     assert torch.equal(out.points, torch.from_numpy(expected["priors"]))
-    assert relative_error(out.cls_logits[0], expected["cls_logits"]) <= TOLERANCE
-    assert relative_error(out.boxes[0], expected["boxes"]) <= TOLERANCE
+    errors = relative_error(out.cls_logits[0], expected["cls_logits"]), relative_error(out.boxes[0], expected["boxes"])
+    print(f"RTMDet-{size}: max relative error class logits {errors[0]:.2e}, boxes {errors[1]:.2e}")
+    assert max(errors) <= TOLERANCE
     distances = torch.cat([out.points - out.boxes[0, :, :2], out.boxes[0, :, 2:] - out.points], -1)
     assert relative_error(distances, expected["distances"]) <= TOLERANCE
 

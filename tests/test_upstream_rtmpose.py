@@ -20,7 +20,7 @@ from synloc_exp.models.checkpoint_io import read_checkpoint
 from synloc_exp.models.convert_mmpose import HALPE26_KEYPOINTS, SYNLOC_FROM_HALPE26
 from synloc_exp.models.cspnext import BN_EPS, BN_MOMENTUM
 from synloc_exp.models.rtmpose import MEAN_RGB, STD_RGB
-from upstream_env import requires_upstream, run_upstream
+from upstream_env import relative_error, requires_upstream, run_upstream
 
 pytestmark = [pytest.mark.upstream, requires_upstream]
 
@@ -46,11 +46,6 @@ def _reference(references: Path, size: str) -> tuple[dict, dict[str, np.ndarray]
     folder = references / CONFIGS[size]
     config = json.loads((folder / "config.json").read_text())
     return config, dict(np.load(folder / "outputs.npz")), folder / "checkpoint.pth"
-
-
-def _relative_error(ours: torch.Tensor, theirs: np.ndarray) -> float:
-    theirs = torch.from_numpy(theirs)
-    return float((ours - theirs).abs().max() / theirs.abs().max())
 
 
 def _loaded(size: str, config: dict, checkpoint: Path) -> RTMPose:
@@ -86,8 +81,8 @@ def test_loaded_network_reproduces_mmpose_simcc_logits(references, size):
     net = _loaded(size, config, checkpoint)
     with torch.no_grad():
         logits_x, logits_y = net(torch.from_numpy(outputs["image"]))
-    error_x = _relative_error(logits_x, outputs["logits_x"])
-    error_y = _relative_error(logits_y, outputs["logits_y"])
+    error_x = relative_error(logits_x, outputs["logits_x"])
+    error_y = relative_error(logits_y, outputs["logits_y"])
     print(f"RTMPose-{size} {CONFIGS[size]}: max relative error x {error_x:.2e}, y {error_y:.2e}")
     assert error_x <= MAX_RELATIVE_ERROR and error_y <= MAX_RELATIVE_ERROR
 
@@ -101,7 +96,7 @@ def test_the_comparison_would_catch_another_batchnorm_eps(references):
             module.eps = 1e-3
     with torch.no_grad():
         logits_x, _ = net(torch.from_numpy(outputs["image"]))
-    assert _relative_error(logits_x, outputs["logits_x"]) > 100 * MAX_RELATIVE_ERROR
+    assert relative_error(logits_x, outputs["logits_x"]) > 100 * MAX_RELATIVE_ERROR
 
 
 def test_published_x_halpe26_checkpoint_loads_into_the_two_keypoint_model(references):

@@ -11,7 +11,9 @@ import os
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 UPSTREAM_PYTHON = Path(os.environ.get("SYNLOC_UPSTREAM_PYTHON", "/tmp/venv-upstream/bin/python"))
 TOOLS = Path(__file__).resolve().parents[1] / "tools" / "upstream"
@@ -32,3 +34,9 @@ def run_upstream(script: str, *args: str, timeout: float = 600) -> None:
         env={**os.environ, "PYTHONPATH": str(TOOLS)},
     )
     assert proc.returncode == 0, f"{script} failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}"
+
+
+def relative_error(ours: torch.Tensor, theirs: np.ndarray) -> float:
+    """``max |ours - theirs| / max |theirs|``, in ``ours``' dtype."""
+    reference = torch.from_numpy(theirs).to(ours.dtype)
+    return float((ours - reference).abs().max() / reference.abs().max())
