@@ -11,7 +11,7 @@ DEVKIT ?= /tmp/venv-devkit
 UPSTREAM ?= /tmp/venv-upstream
 
 .DEFAULT_GOAL := help
-.PHONY: help install test test-slow test-upstream lint format bench ui demo ablations devkit-venv upstream-venv clean distclean
+.PHONY: help install test test-slow test-upstream test-extras lint format bench ui demo ablations devkit-venv upstream-venv clean distclean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  %-12s %s\n", $$1, $$2}'
@@ -31,6 +31,10 @@ test-slow: $(STAMP) ## run the slow tests (end-to-end CLI runs, longer trainings
 
 test-upstream: $(STAMP) ## compare the networks with mmpose's and mmdet's own code (needs make upstream-venv)
 	SYNLOC_UPSTREAM_PYTHON=$(UPSTREAM)/bin/python $(PY) -m pytest -m upstream
+
+test-extras: $(STAMP) ## install the optional extras into .venv (.[dev,yolo26,slurm]; YOLO26 is AGPL-3.0) and run their tests
+	$(PY) -m pip install -e '.[dev,yolo26,slurm]'
+	$(PY) -m pytest -m extras
 
 lint: $(STAMP) ## ruff lint and format check, and the layer contract (import-linter)
 	$(VENV)/bin/ruff check src tests benchmarks tools

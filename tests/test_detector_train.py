@@ -159,6 +159,10 @@ def test_train_stage_resumes_after_an_interruption(fake_root, tmp_path, monkeypa
 def test_detector_configs_compose_and_build(name):
     from hydra.utils import instantiate
 
+    from synloc_exp.models.yolo26 import INSTALL_COMMAND, ultralytics_available
+
+    if name.startswith("yolo26_") and not ultralytics_available():
+        pytest.skip(f"{name} needs the optional [yolo26] extra: {INSTALL_COMMAND}")
     cfg = compose([f"detector={name}"])
     detector = cfg.detector
     assert detector.train_domain in ("full", "sahi_crops") and detector.input_size % 32 == 0

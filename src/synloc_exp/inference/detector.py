@@ -16,12 +16,14 @@ from torch import nn
 from synloc_exp.boxes import letterbox, postprocess
 from synloc_exp.inference.checkpoints import read_network
 from synloc_exp.models.rtmdet import RTMDet
+from synloc_exp.models.yolo26 import NETWORK as YOLO26_NETWORK
+from synloc_exp.models.yolo26 import YOLO26
 
 
-def _net(model: nn.Module) -> RTMDet:
+def _net(model: nn.Module) -> RTMDet | YOLO26:
     net = getattr(model, "net", model)
-    if not isinstance(net, RTMDet):
-        raise TypeError(f"detect expects an RTMDet or a module with .net, got {type(model).__name__}")
+    if not isinstance(net, RTMDet | YOLO26):
+        raise TypeError(f"detect expects an RTMDet, a YOLO26 or a module with .net, got {type(model).__name__}")
     return net
 
 
@@ -39,7 +41,7 @@ def detect(
     """Run the detector on many images or crops of any sizes; one forward pass per chunk of ``batch_size``.
 
     Args:
-        model: an ``RTMDet`` (or a ``DetectorModule``); put in eval mode here.
+        model: an ``RTMDet`` or a ``YOLO26`` (or a ``DetectorModule``); put in eval mode here.
         images_or_crops: (H_i, W_i, 3) uint8 RGB arrays.
         input_size: letterbox size (a multiple of 32).
         device: where to run; default the model's device.
@@ -65,10 +67,11 @@ def detect(
     return results
 
 
-def load_detector(checkpoint: str | os.PathLike, map_location: str | torch.device = "cpu") -> RTMDet:
+def load_detector(checkpoint: str | os.PathLike, map_location: str | torch.device = "cpu") -> RTMDet | YOLO26:
     """The network of a ``DetectorModule`` Lightning checkpoint (its ``detector_net`` config + weights),
-    in eval mode. Takes the EMA weights when the module kept an EMA."""
+    in eval mode. Takes the EMA weights when the module kept an EMA. A YOLO26 config says so (``network``);
+    any other is an RTMDet's."""
     config, state = read_network(checkpoint, "detector_net", "detector", map_location=map_location, weights_only=False)
-    net = RTMDet(**config)
+    net = YOLO26.from_config(config) if config.get("network") == YOLO26_NETWORK else RTMDet(**config)
     net.load_state_dict(state)
     return net.eval()

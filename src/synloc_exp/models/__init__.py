@@ -1,7 +1,9 @@
 """Networks, plain PyTorch (no Hydra, no Lightning): the CSPNeXt backbone, the RTMPose head (RTMCC, SimCC
-codec and loss), the detector network, the loader of mmpose checkpoints and the safe checkpoint reader it uses.
+codec and loss), the detector networks (RTMDet; YOLO26, ultralytics' own, from the optional `[yolo26]` extra,
+imported only when one is built), the loaders of mmpose, mmdet and ultralytics checkpoints and the safe
+checkpoint reader they use.
 
-May import :mod:`synloc_exp.io` only.
+May import :mod:`synloc_exp.io` only (and, for YOLO26, ultralytics).
 """
 
 from synloc_exp.models.checkpoint_io import StateDictMismatch, check_state_dict
@@ -12,6 +14,7 @@ from synloc_exp.models.rtmcc import RTMCCBlock, RTMCCHead, ScaleNorm
 from synloc_exp.models.rtmdet import RTMDet, load_mmdet_weights
 from synloc_exp.models.rtmpose import RTMPose
 from synloc_exp.models.simcc import KLDiscretLoss, SimCCCodec, flip_average, simcc_sigma
+from synloc_exp.models.yolo26 import YOLO26, load_ultralytics_weights
 
 __all__ = [
     "CSPNEXT_PRESETS",
@@ -24,9 +27,11 @@ __all__ = [
     "ScaleNorm",
     "SimCCCodec",
     "StateDictMismatch",
+    "YOLO26",
     "check_state_dict",
     "flip_average",
     "load_mmdet_weights",
     "load_mmpose_weights",
+    "load_ultralytics_weights",
     "simcc_sigma",
 ]

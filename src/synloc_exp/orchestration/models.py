@@ -26,6 +26,7 @@ from synloc_exp.inference.localizer import Localizer, TilingSettings
 from synloc_exp.inference.pose import load_pose_net
 from synloc_exp.models.convert_mmpose import load_mmpose_weights
 from synloc_exp.models.rtmdet import load_mmdet_weights
+from synloc_exp.models.yolo26 import YOLO26, load_ultralytics_weights
 from synloc_exp.orchestration.specs import training_splits
 from synloc_exp.orchestration.stages import is_global_zero
 from synloc_exp.training.trainer import evaluate_checkpoint, fit_resuming, seed_all
@@ -47,7 +48,8 @@ def model_cfg(cfg: DictConfig, model: str) -> DictConfig:
 def build_module(cfg: DictConfig, model: str) -> L.LightningModule:
     """The Lightning module of ``cfg.<model>`` (network, optimizer and scheduler partials, loss), the pose
     network starting from local mmpose weights when ``pose.init_checkpoint`` is set, the detector from local
-    mmdet weights when ``detector.init_checkpoint`` is."""
+    mmdet weights (an RTMDet) or a local ultralytics checkpoint (a YOLO26: unpickled, so a trusted file) when
+    ``detector.init_checkpoint`` is."""
     node = model_cfg(cfg, model)
     net = instantiate(node.net, _convert_="all")
     if model == "pose" and node.get("init_checkpoint"):
@@ -55,7 +57,8 @@ def build_module(cfg: DictConfig, model: str) -> L.LightningModule:
         load_mmpose_weights(net, node.init_checkpoint, src_input_size=tuple(src_size) if src_size else None)
     if model == "detector":
         if node.get("init_checkpoint"):
-            load_mmdet_weights(net, node.init_checkpoint)
+            load = load_ultralytics_weights if isinstance(net, YOLO26) else load_mmdet_weights
+            load(net, node.init_checkpoint)
         log.info("detector %s: %.2fM parameters", node.get("name", "?"), net.num_parameters() / 1e6)
     return instantiate(node.module, net=net, _convert_="all")
 

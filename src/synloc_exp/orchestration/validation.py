@@ -10,6 +10,9 @@ without that group) is not checked. The choices are the constants of the code th
 A model a task trains (:func:`trained_models`) that starts from published weights needs that file before any
 work: a missing ``<model>.init_checkpoint`` is reported with the model-zoo page and the ``task=fetch_weights``
 command that downloads it (:mod:`~synloc_exp.orchestration.weights`).
+
+A detector whose network comes with an optional extra (YOLO26: `[yolo26]`, ultralytics) is reported when the
+extra is not installed, with its install command.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from omegaconf.errors import MissingMandatoryValue
 from synloc_exp.inference.localizer import POSITIONS, SCORE_MODES, STRATEGIES, TilingSettings
 from synloc_exp.models.rtmpose import STAGE_OF_STRIDE
 from synloc_exp.models.simcc import DECODE_MODES
+from synloc_exp.models.yolo26 import YOLO26, missing_extra_message, ultralytics_available
 from synloc_exp.orchestration.specs import needs_detector, needs_pose
 from synloc_exp.orchestration.weights import INIT_KEY, missing_message
 from synloc_exp.tiling import MERGE_METHODS, MERGE_METRICS
@@ -268,6 +272,30 @@ def weights_problems(cfg: DictConfig) -> list[str]:
     return problems
 
 
+# The `_target_` of a YOLO26 detector network, which needs the `[yolo26]` extra.
+YOLO26_TARGET = f"{YOLO26.__module__}.{YOLO26.__qualname__}"
+
+
+def extras_problems(cfg: DictConfig) -> list[str]:
+    """A YOLO26 detector the task builds without the `[yolo26]` extra installed; one it trains from a file that is
+    no ultralytics checkpoint (an mmdet ``.pth`` given by hand)."""
+    if OmegaConf.select(cfg, "detector.net._target_", default=None) != YOLO26_TARGET:
+        return []
+    task = cfg.get("task")
+    name = task.get("name") if isinstance(task, DictConfig) else None
+    problems = []
+    builds = name == "train_detector" or (name in ("experiment", "localize") and needs_detector(cfg))
+    if builds and not ultralytics_available():
+        problems.append(f"config key 'detector.net._target_': {YOLO26_TARGET}: {missing_extra_message()}")
+    start = cfg.detector.get(INIT_KEY)
+    if "detector" in trained_models(cfg) and isinstance(start, str) and start and Path(start).suffix != ".pt":
+        problems.append(
+            f"config key 'detector.{INIT_KEY}': a YOLO26 starts from an ultralytics checkpoint (a .pt such as "
+            f"yolo26l.pt), got {start!r}; set it to that file or to null"
+        )
+    return problems
+
+
 def validate_config(cfg: DictConfig) -> None:
     """Raise :class:`ConfigError` naming every bad key, its value and what it allows, and every missing starting
     weights file; None when all is well."""
@@ -275,5 +303,7 @@ def validate_config(cfg: DictConfig) -> None:
     # A value this check reads that cannot be resolved (the tiling, the pipeline, a path) is a line above already.
     with contextlib.suppress(Exception):
         problems += weights_problems(cfg)
+    with contextlib.suppress(Exception):
+        problems += extras_problems(cfg)
     if problems:
         raise ConfigError(problems)

@@ -12,8 +12,10 @@ import torch
 from synloc_exp.boxes import postprocess
 from synloc_exp.evaluation import evaluate_boxes
 from synloc_exp.models.rtmdet import RTMDet
+from synloc_exp.models.yolo26 import YOLO26
 from synloc_exp.training.detector.data import coco_ground_truth
 from synloc_exp.training.detector.loss import DetectionLoss
+from synloc_exp.training.detector.yolo26_loss import YOLO26Loss
 from synloc_exp.training.distributed import gather_objects
 from synloc_exp.training.ema import ExpMomentumEMA
 from synloc_exp.training.optim import parameter_groups
@@ -22,13 +24,15 @@ log = logging.getLogger(__name__)
 
 
 class DetectorModule(L.LightningModule):
-    """Train and evaluate an ``RTMDet``.
+    """Train and evaluate an ``RTMDet`` or a ``YOLO26``.
 
     Args:
         net: the network.
         optimizer: a factory ``optimizer(param_groups) -> Optimizer`` (a Hydra ``_partial_``).
         scheduler: optional factory ``scheduler(optimizer, total_steps=N) -> LRScheduler`` stepped per batch.
-        loss: the criterion (default ``DetectionLoss()``).
+        loss: the criterion (default ``DetectionLoss()``). One with ``bind(net)`` is given the network (YOLO26's
+            ``YOLO26Loss`` reads its head), one with ``set_epoch(epoch, max_epochs)`` the epoch of every training batch
+            (its loss weights follow the epoch).
         score_threshold, nms_iou_threshold, max_detections: decoding for validation, test and predict.
         ema_momentum, ema_gamma: an EMA of the weights with mmengine's ExpMomentumEMA schedule (RTMDet's):
             momentum ``(1 - m) * exp(-(1 + step) / gamma) + m``, so early steps nearly copy the weights;
@@ -42,10 +46,10 @@ class DetectorModule(L.LightningModule):
 
     def __init__(
         self,
-        net: RTMDet,
+        net: RTMDet | YOLO26,
         optimizer: Callable[[Iterable], torch.optim.Optimizer],
         scheduler: Callable[..., torch.optim.lr_scheduler.LRScheduler] | None = None,
-        loss: DetectionLoss | None = None,
+        loss: DetectionLoss | YOLO26Loss | None = None,
         score_threshold: float = 0.001,
         nms_iou_threshold: float = 0.65,
         max_detections: int = 300,
@@ -57,16 +61,18 @@ class DetectorModule(L.LightningModule):
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
         self.loss = loss or DetectionLoss()
+        if hasattr(self.loss, "bind"):
+            self.loss.bind(net)
         self.score_threshold = float(score_threshold)
         self.nms_iou_threshold = float(nms_iou_threshold)
         self.max_detections = int(max_detections)
         self.ema = ExpMomentumEMA(net, ema_momentum, ema_gamma) if ema_momentum is not None else None
         self._eval_images: list[dict[str, Any]] = []
         self._eval_detections: list[dict[str, Any]] = []
-        log.info("RTMDet: %.2fM parameters", net.num_parameters() / 1e6)
+        log.info("%s: %.2fM parameters", type(net).__name__, net.num_parameters() / 1e6)
 
     @property
-    def inference_net(self) -> RTMDet:
+    def inference_net(self) -> RTMDet | YOLO26:
         """The weights evaluated and exported: the EMA when enabled."""
         return self.ema.average if self.ema is not None else self.net
 
@@ -89,9 +95,15 @@ class DetectorModule(L.LightningModule):
         self.log("train/loss", losses["loss"], on_step=True, on_epoch=True, prog_bar=True, batch_size=size)
         self.log("train/loss_cls", losses["loss_cls"], on_step=True, on_epoch=True, batch_size=size)
         self.log("train/loss_box", losses["loss_box"], on_step=True, on_epoch=True, batch_size=size)
-        self.log("train/num_fg", losses["num_fg"].float() / size, on_step=False, on_epoch=True, batch_size=size)
+        if "num_fg" in losses:  # ultralytics' criterion (YOLO26) does not report its positives
+            self.log("train/num_fg", losses["num_fg"].float() / size, on_step=False, on_epoch=True, batch_size=size)
         self.log("train/lr", self.optimizers().param_groups[0]["lr"], on_step=True, on_epoch=False, batch_size=size)
         return losses["loss"]
+
+    def on_train_batch_start(self, batch, batch_idx: int) -> None:
+        # At every batch: a training resumed inside an epoch does not start that epoch again.
+        if hasattr(self.loss, "set_epoch"):
+            self.loss.set_epoch(self.current_epoch, self.trainer.max_epochs)
 
     def on_train_batch_end(self, outputs, batch, batch_idx: int) -> None:
         if self.ema is not None:
