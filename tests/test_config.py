@@ -61,8 +61,16 @@ def _skip_without_plugin(group: str, name: str) -> None:
                 pytest.skip(f"{group}/{name} needs the optional Hydra plugin {module}")
 
 
+# Groups whose files are included into their parent group's node (`recipe@_here_`): chosen as `group@parent`.
+MERGED_INTO_PARENT = {"detector/recipe": "detector"}
+
+
+def _choice(group: str) -> str:
+    return f"{group}@{MERGED_INTO_PARENT[group]}" if group in MERGED_INTO_PARENT else group
+
+
 def _override(group: str, name: str) -> str:
-    return f"+{group}={name}" if group == "experiment" else f"{group}={name}"
+    return f"+{group}={name}" if group == "experiment" else f"{_choice(group)}={name}"
 
 
 def _resolved(overrides: list[str], tmp_path: Path) -> tuple[dict, DictConfig]:
@@ -93,7 +101,7 @@ def test_group_discovery_finds_the_foundation_files():
 def test_every_group_config_composes_and_resolves(group, name, tmp_path):
     _skip_without_plugin(group, name)
     resolved, choices = _resolved([_override(group, name)], tmp_path)
-    assert choices.get(group) == name
+    assert choices.get(_choice(group)) == name
     assert resolved["paths"]["root"] == str(ROOT)
     assert resolved["paths"]["output_dir"] == str(tmp_path / "run")
     assert resolved["task"]["name"] and resolved["task"]["fn"]

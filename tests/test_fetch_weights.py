@@ -48,14 +48,55 @@ def _leftovers(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if p.name.startswith(".") or p.suffix in (".part", ".partial"))
 
 
-def test_the_registry_is_what_openmmlab_publishes():
-    assert set(PUBLISHED) == {"rtmdet_m_coco", NAME}
-    for name, entry in PUBLISHED.items():
+def test_the_registry_is_what_openmmlab_and_ultralytics_publish():
+    openmmlab = {name: entry for name, entry in PUBLISHED.items() if entry.licence == "Apache-2.0"}
+    assert set(openmmlab) == {f"rtmdet_{size}_coco" for size in ("tiny", "s", "m", "l", "x")} | {NAME}
+    for name, entry in openmmlab.items():
         assert entry.name == name and entry.model in ("detector", "pose")
         assert entry.url.startswith("https://download.openmmlab.com/") and entry.url.endswith("/" + entry.file_name)
         assert re.fullmatch(r"[0-9a-f]{8}", entry.sha256_prefix)
         assert f"-{entry.sha256_prefix}" in entry.file_name  # OpenMMLab's name carries the hash prefix
-        assert entry.zoo_page.startswith("https://github.com/open-mmlab/") and entry.licence == "Apache-2.0"
+        assert entry.zoo_page.startswith("https://github.com/open-mmlab/")
+    ultralytics = {name: entry for name, entry in PUBLISHED.items() if entry.licence == "AGPL-3.0"}
+    assert set(ultralytics) == {f"yolo26{size}_coco" for size in "nsmlx"}
+    assert set(openmmlab) | set(ultralytics) == set(PUBLISHED)
+    for entry in ultralytics.values():
+        assert entry.model == "detector" and entry.sha256_prefix is None
+        assert entry.url == f"{weights.ULTRALYTICS_ASSETS}/{entry.file_name}"
+
+
+@pytest.mark.extras
+def test_the_yolo26_urls_are_where_ultralytics_itself_fetches_them():
+    """ultralytics' ``attempt_download_asset`` takes a known asset from its default release of the assets repo."""
+    pytest.importorskip("ultralytics")
+    import inspect
+
+    from synloc_exp.models.yolo26 import import_ultralytics
+
+    import_ultralytics()
+    from ultralytics.utils import downloads
+
+    release = inspect.signature(downloads.attempt_download_asset).parameters["release"].default
+    assert (
+        weights.ULTRALYTICS_ASSETS == f"https://github.com/{downloads.GITHUB_ASSETS_REPO}/releases/download/{release}"
+    )
+    for entry in PUBLISHED.values():
+        if entry.licence == "AGPL-3.0":
+            assert entry.file_name in downloads.GITHUB_ASSETS_NAMES
+
+
+def test_weights_published_without_a_hash_download_unchecked_and_are_kept(tmp_path):
+    source = tmp_path / "mirror" / "yolo26n.pt"
+    source.parent.mkdir()
+    source.write_bytes(b"ultralytics weights")
+    entry = PUBLISHED["yolo26n_coco"]
+    target = tmp_path / "weights" / entry.file_name
+    target.parent.mkdir()
+    assert fetch(entry, target, url=source.as_uri(), progress=False)
+    assert target.read_bytes() == b"ultralytics weights"
+    target.write_bytes(b"another file")  # no hash to tell: kept as it is, never overwritten
+    assert not fetch(entry, target, url=source.as_uri(), progress=False)
+    assert target.read_bytes() == b"another file"
 
 
 def test_the_task_file_downloads_into_the_weights_folder_by_default():

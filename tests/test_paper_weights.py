@@ -156,8 +156,28 @@ def test_bad_init_values_are_named(override, key):
     assert any(line.startswith(f"config key '{key}'") for line in config_problems(compose([override])))
 
 
-def test_the_scale_file_names_the_registry_s_files():
-    """paper.yaml spells the file names out; each is a registered file of the model it starts."""
-    text = (config_dir() / "scale" / "paper.yaml").read_text()
-    assert f"${{paths.weights_dir}}/{DETECTOR.file_name}" in text
-    assert f"${{paths.weights_dir}}/{POSE.file_name}" in text
+DETECTOR_CONFIGS = sorted(p.stem for p in (config_dir() / "detector").glob("*.yaml") if p.stem != "default")
+
+
+@pytest.mark.parametrize("detector", DETECTOR_CONFIGS)
+def test_at_paper_scale_every_detector_starts_from_its_own_published_weights(detector):
+    """rtmdet_<size> from RTMDet-<size>'s COCO file, yolo26_<size> from yolo26<size>.pt: the file the
+    detector config names, of a registered entry for the detector."""
+    cfg = compose(["scale=paper", f"detector={detector}"])
+    entry = PUBLISHED[cfg.detector.published_weights]
+    assert entry.model == "detector"
+    assert cfg.detector.init_checkpoint == f"{cfg.paths.weights_dir}/{entry.file_name}"
+    family, size = detector.split("_")
+    assert entry.file_name.startswith(f"{family}_{size}_" if family == "rtmdet" else f"{family}{size}.")
+
+
+def test_a_network_without_published_weights_trains_from_scratch_at_paper_scale():
+    cfg = compose(["scale=paper", "detector=default", "pose=rtmpose_t"])
+    assert cfg.detector.published_weights is None and cfg.detector.init_checkpoint is None
+    assert cfg.pose.published_weights is None and cfg.pose.init_checkpoint is None
+
+
+def test_an_unknown_published_name_lists_the_registered_ones():
+    cfg = compose(["scale=paper", "detector.published_weights=rtmdet_q_coco"])
+    with pytest.raises(Exception, match="rtmdet_m_coco"):
+        cfg.detector.init_checkpoint  # noqa: B018 (resolving is the check)

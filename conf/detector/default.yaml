@@ -13,6 +13,8 @@ epochs_by_domain:
 epochs: ${.epochs_by_domain.${.train_domain}}
 batch_size: 16
 
+published_weights: null  # no published weights for this size
+
 net:
   # RTMDet-tiny's depth at two thirds of its width (widen 0.25 against 0.375: 2.17M parameters, neck and head
   # 64 wide), as cheap per step on two cores as the demo's earlier detector; no mmdet checkpoint has this size.

@@ -5,3 +5,4 @@ net:
   deepen_factor: 1.0
   widen_factor: 1.0
   exp_on_reg: true
+published_weights: rtmdet_l_coco

@@ -6,3 +6,4 @@ net:
   deepen_factor: 0.67
   widen_factor: 0.75
   exp_on_reg: true
+published_weights: rtmdet_m_coco

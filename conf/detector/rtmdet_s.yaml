@@ -4,3 +4,4 @@ name: rtmdet_s
 net:
   deepen_factor: 0.33
   widen_factor: 0.5
+published_weights: rtmdet_s_coco

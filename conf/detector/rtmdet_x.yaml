@@ -5,3 +5,4 @@ net:
   deepen_factor: 1.33
   widen_factor: 1.25
   exp_on_reg: true
+published_weights: rtmdet_x_coco

@@ -5,6 +5,7 @@ name: rtmpose_t
 input_size: [192, 256]   # (w, h), multiples of 32
 sigma: null              # SimCC label sigma (x, y) in bins; null: mmpose's value for the input size
 init_checkpoint: null    # a local mmpose RTMPose checkpoint (.pth) to start from; nothing is downloaded
+published_weights: null  # the published weights `scale=paper` starts from (a name in orchestration/weights.py)
 init_input_size: null    # that checkpoint's input (w, h) when it differs from input_size
 num_threads: null        # torch intra-op threads while training / testing; null: torch's default
 monitor: val/world_err_median

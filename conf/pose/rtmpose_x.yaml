@@ -5,3 +5,4 @@ input_size: [288, 384]
 net:
   deepen_factor: 1.33
   widen_factor: 1.25
+published_weights: rtmpose_x_body7_halpe26_384x288

@@ -12,10 +12,12 @@ scale_name: paper
 grid:
   slice_size: 1280
   overlap: 0.2
+# Each model starts from the published weights its config names (`published_weights`; null: from scratch):
+# RTMDet-m's COCO file here, yolo26l.pt with detector=yolo26_l, RTMPose-X's Body-7 file.
 detector:
-  init_checkpoint: ${paths.weights_dir}/rtmdet_m_8xb32-300e_coco_20220719_112220-229f527c.pth
+  init_checkpoint: ${synloc_weights:${paths.weights_dir},${detector.published_weights}}
 pose:
-  init_checkpoint: ${paths.weights_dir}/rtmpose-x_simcc-body7_pt-body7-halpe26_700e-384x288-7fb6e239_20230606.pth
+  init_checkpoint: ${synloc_weights:${paths.weights_dir},${pose.published_weights}}
   init_input_size: [288, 384]  # the Body-7 weights' input (w, h)
 pipeline:
   device: cuda

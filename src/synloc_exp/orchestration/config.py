@@ -7,14 +7,17 @@ from collections.abc import Sequence
 from omegaconf import DictConfig, OmegaConf
 
 from synloc_exp.orchestration.paths import config_dir, default_tracking_uri, project_root
+from synloc_exp.orchestration.weights import published_path
 
 
 def register_resolvers() -> None:
-    """Resolvers used by ``conf/paths``; safe to call more than once."""
+    """Resolvers used by ``conf/paths`` and ``conf/scale/paper.yaml``; safe to call more than once."""
     if not OmegaConf.has_resolver("synloc_root"):
         OmegaConf.register_new_resolver("synloc_root", lambda: str(project_root()))
     if not OmegaConf.has_resolver("synloc_tracking_uri"):
         OmegaConf.register_new_resolver("synloc_tracking_uri", default_tracking_uri)
+    if not OmegaConf.has_resolver("synloc_weights"):
+        OmegaConf.register_new_resolver("synloc_weights", published_path)
 
 
 def compose(overrides: Sequence[str] = (), return_hydra_config: bool = False) -> DictConfig:

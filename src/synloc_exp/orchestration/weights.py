@@ -30,30 +30,45 @@ INIT_KEY = "init_checkpoint"  # in the `detector` and `pose` nodes
 @dataclass(frozen=True)
 class PublishedWeights:
     """One published checkpoint. ``model``: the config node it starts (``detector`` or ``pose``);
-    ``sha256_prefix``: the start of the file's SHA-256, the 8 hex digits OpenMMLab puts in its file names."""
+    ``sha256_prefix``: the start of the file's SHA-256, the 8 hex digits OpenMMLab puts in its file names; None
+    where the publisher gives none (ultralytics)."""
 
     name: str
     model: str
     description: str
     file_name: str
     url: str
-    sha256_prefix: str
+    sha256_prefix: str | None
     zoo_page: str
     licence: str = "Apache-2.0"
 
 
+MMDET_RTMDET = "https://download.openmmlab.com/mmdetection/v3.0/rtmdet"
+# (size, file name) of mmdet 3.3.0's RTMDet COCO checkpoints (its configs/rtmdet/metafile.yml).
+RTMDET_COCO = (
+    ("tiny", "rtmdet_tiny_8xb32-300e_coco_20220902_112414-78e30dcc.pth"),
+    ("s", "rtmdet_s_8xb32-300e_coco_20220905_161602-387a891e.pth"),
+    ("m", "rtmdet_m_8xb32-300e_coco_20220719_112220-229f527c.pth"),
+    ("l", "rtmdet_l_8xb32-300e_coco_20220719_112030-5a0be7c4.pth"),
+    ("x", "rtmdet_x_8xb32-300e_coco_20220715_230555-cc79b9ae.pth"),
+)
+# Where ultralytics 8.4.190 itself fetches yolo26<size>.pt (``attempt_download_asset``'s default release).
+ULTRALYTICS_ASSETS = "https://github.com/ultralytics/assets/releases/download/v8.4.0"
+
 PUBLISHED: dict[str, PublishedWeights] = {
     w.name: w
     for w in (
-        PublishedWeights(
-            name="rtmdet_m_coco",
-            model="detector",
-            description="RTMDet-m trained on COCO (mmdetection 3.3.0)",
-            file_name="rtmdet_m_8xb32-300e_coco_20220719_112220-229f527c.pth",
-            url="https://download.openmmlab.com/mmdetection/v3.0/rtmdet/rtmdet_m_8xb32-300e_coco/"
-            "rtmdet_m_8xb32-300e_coco_20220719_112220-229f527c.pth",
-            sha256_prefix="229f527c",
-            zoo_page="https://github.com/open-mmlab/mmdetection/tree/v3.3.0/configs/rtmdet",
+        *(
+            PublishedWeights(
+                name=f"rtmdet_{size}_coco",
+                model="detector",
+                description=f"RTMDet-{size} trained on COCO (mmdetection 3.3.0)",
+                file_name=file_name,
+                url=f"{MMDET_RTMDET}/{file_name.rsplit('_', 2)[0]}/{file_name}",
+                sha256_prefix=file_name.rsplit("-", 1)[1].removesuffix(".pth"),
+                zoo_page="https://github.com/open-mmlab/mmdetection/tree/v3.3.0/configs/rtmdet",
+            )
+            for size, file_name in RTMDET_COCO
         ),
         PublishedWeights(
             name="rtmpose_x_body7_halpe26_384x288",
@@ -65,8 +80,28 @@ PUBLISHED: dict[str, PublishedWeights] = {
             sha256_prefix="7fb6e239",
             zoo_page="https://github.com/open-mmlab/mmpose/tree/v1.3.2/projects/rtmpose",
         ),
+        # Ultralytics publishes no hash of its weights: these download unchecked (the hash is logged).
+        *(
+            PublishedWeights(
+                name=f"yolo26{size}_coco",
+                model="detector",
+                description=f"YOLO26-{size.upper()} trained on COCO (ultralytics; the [yolo26] extra)",
+                file_name=f"yolo26{size}.pt",
+                url=f"{ULTRALYTICS_ASSETS}/yolo26{size}.pt",
+                sha256_prefix=None,
+                zoo_page="https://github.com/ultralytics/assets/releases/tag/v8.4.0",
+                licence="AGPL-3.0",
+            )
+            for size in "nsmlx"
+        ),
     )
 }
+
+
+def published_path(weights_dir: str | os.PathLike, name: str | None) -> str | None:
+    """``weights_dir/<file>`` of the published weights ``name`` (a config's ``published_weights``); None for
+    None. The ``synloc_weights`` config resolver."""
+    return None if name is None else str(Path(weights_dir) / by_names([name])[0].file_name)
 
 
 class WeightsMismatch(RuntimeError):
@@ -124,10 +159,16 @@ def fetch(weights: PublishedWeights, target: str | os.PathLike, url: str | None 
     """Download ``weights`` (from ``url``, default its published URL) to ``target``; True when downloaded,
     False when ``target`` already holds it. The SHA-256 prefix is checked while downloading, into a temporary
     file renamed over ``target`` only when it matches, so a failed download leaves nothing behind. A file at
-    ``target`` with another hash is never overwritten: :class:`WeightsMismatch`."""
+    ``target`` with another hash is never overwritten: :class:`WeightsMismatch`. Weights published without a
+    hash (``sha256_prefix`` None) are downloaded unchecked, and a present file kept; their hash is logged."""
     target = Path(target)
     if target.exists():
         digest = sha256_file(target)
+        if weights.sha256_prefix is None:
+            log.info(
+                "%s: %s is present (sha256 %s; its publisher gives no hash to check)", weights.name, target, digest
+            )
+            return False
         if digest.startswith(weights.sha256_prefix):
             return False
         raise WeightsMismatch(
@@ -141,4 +182,6 @@ def fetch(weights: PublishedWeights, target: str | os.PathLike, url: str | None 
             torch.hub.download_url_to_file(source, str(tmp), hash_prefix=weights.sha256_prefix, progress=progress)
         except RuntimeError as err:  # torch.hub's hash mismatch names neither the file nor the URL
             raise WeightsMismatch(f"{source}: not the published {weights.name} ({err})") from err
+        if weights.sha256_prefix is None:
+            log.warning("%s: downloaded unchecked (no published hash), sha256 %s", weights.name, sha256_file(tmp))
     return True
