@@ -42,10 +42,9 @@ def timed(fn, repeats: int) -> float:
     return (time.perf_counter() - start) / repeats
 
 
-def train_step_rate(dataset: WindowDataset, net: RTMDet, batch_size: int = 8) -> float:
-    """Crops/s of one optimizer step (forward, loss with assignment, backward, AdamW) on a fixed batch."""
-    batch = collate([dataset[i] for i in range(batch_size)])
-    criterion = DetectionLoss()
+def train_step_rate(batch: dict, net: torch.nn.Module, criterion) -> float:
+    """Crops/s of one optimizer step (forward, ``criterion`` with its assignment, backward, AdamW) on a fixed
+    ``collate`` batch."""
     optimizer = torch.optim.AdamW(net.parameters(), lr=1e-3)
     net.train()
 
@@ -58,7 +57,7 @@ def train_step_rate(dataset: WindowDataset, net: RTMDet, batch_size: int = 8) ->
         loss["loss"].backward()
         optimizer.step()
 
-    return batch_size / timed(step, 3)
+    return len(batch["images"]) / timed(step, 3)
 
 
 def detect_rate(net: RTMDet, crops: list[np.ndarray], size: int, batch_size: int, repeats: int) -> float:
@@ -83,7 +82,7 @@ def bench_scale(report, tmp: Path, label: str, width: int, height: int, size: in
     net = network(name)
     crops = [dataset.load(i)[0] for i in range(min(n, 8))]
     if label == "demo":
-        rate = train_step_rate(dataset, net)
+        rate = train_step_rate(collate([dataset[i] for i in range(8)]), net, DetectionLoss())
         report(f"train step detector={name} {size}px, batch 8 (fwd+loss+bwd+AdamW)", rate, "crops/s")
         rate = detect_rate(net, crops, size, 8, 3)
         report(f"inference detector={name} {size}px, batch 8 (detect)", rate, "crops/s")

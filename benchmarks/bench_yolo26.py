@@ -10,14 +10,13 @@ unused head). Needs the ``[yolo26]`` extra; without it this file says so and mea
 from __future__ import annotations
 
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from bench_detector import detect_rate, train_step_rate
 from fake_frames import write_fake_split
 
-from synloc_exp.inference.detector import detect
 from synloc_exp.models.yolo26 import INSTALL_COMMAND, ultralytics_available
 from synloc_exp.training.detector.data import WindowDataset, build_window_cache, collate
 
@@ -41,35 +40,6 @@ def build(name: str):
     return net, loss
 
 
-def timed(fn, repeats: int) -> float:
-    """Seconds per call of ``fn`` after one warm-up call."""
-    fn()
-    start = time.perf_counter()
-    for _ in range(repeats):
-        fn()
-    return (time.perf_counter() - start) / repeats
-
-
-def train_step_rate(net, criterion, batch: dict) -> float:
-    optimizer = torch.optim.AdamW(net.parameters(), lr=1e-3)
-    net.train()
-
-    def step():
-        out = net(batch["images"])
-        loss = criterion(
-            out, batch["gt_boxes"], batch["gt_labels"], batch["gt_mask"], batch["ignore_boxes"], batch["ignore_mask"]
-        )
-        optimizer.zero_grad()
-        loss["loss"].backward()
-        optimizer.step()
-
-    return BATCH / timed(step, 3)
-
-
-def detect_rate(net, crops: list[np.ndarray]) -> float:
-    return len(crops) / timed(lambda: detect(net, crops, SIZE, batch_size=BATCH), 3)
-
-
 def run(report) -> None:
     if not ultralytics_available():
         print(f"  skipped: YOLO26 needs the optional [yolo26] extra (ultralytics, AGPL-3.0): {INSTALL_COMMAND}")
@@ -86,7 +56,7 @@ def run(report) -> None:
         for label, name in DETECTORS:
             net, criterion = build(name)
             report(f"parameters {label} (detector={name}, 1 class)", net.num_parameters() / 1e6, "M")
-            rates[label] = train_step_rate(net, criterion, batch), detect_rate(net, crops)
+            rates[label] = train_step_rate(batch, net, criterion), detect_rate(net, crops, SIZE, BATCH, 3)
             report(f"train step {label} {SIZE}px, batch {BATCH} (fwd+loss+bwd+AdamW)", rates[label][0], "crops/s")
             report(f"inference {label} {SIZE}px, batch {BATCH} (detect)", rates[label][1], "crops/s")
         (yolo, rtmdet) = (rates[label] for label, _ in DETECTORS)
