@@ -95,12 +95,16 @@ def make_fake_split(root: Path, split: str, num_frames: int, seed: int, people: 
     write_annotations(root / "annotations" / f"{split}.json", {"images": images, "annotations": annotations})
 
 
-@pytest.fixture(scope="module")
-def fake_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("synloc_fake")
+def make_fake_root(root: Path) -> Path:
+    """A root with a 4-frame train split and a 2-frame val split."""
     make_fake_split(root, "train", 4, seed=0)
     make_fake_split(root, "val", 2, seed=1)
     return root
+
+
+@pytest.fixture(scope="module")
+def fake_root(tmp_path_factory) -> Path:
+    return make_fake_root(tmp_path_factory.mktemp("synloc_fake"))
 
 
 SETTINGS = CropSettings(input_size=(64, 96), margin=1.6)

@@ -23,7 +23,7 @@ from synloc_exp.training.pose.module import PoseModule
 from synloc_exp.training.sampling import EpochSampler
 from test_detector import make_fake_dataset  # tests/ is on sys.path under pytest
 from test_detector_train import smoke_overrides
-from test_pose_data import make_fake_split
+from test_pose_data import make_fake_root
 
 EPOCHS = 3
 MODULES = {"detector": DetectorModule, "pose": PoseModule}
@@ -80,10 +80,7 @@ def detector_root(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def pose_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("resume_pose")
-    make_fake_split(root, "train", 4, seed=0)
-    make_fake_split(root, "val", 2, seed=1)
-    return root
+    return make_fake_root(tmp_path_factory.mktemp("resume_pose"))
 
 
 def overrides(model: str, root: Path, tmp: Path) -> list[str]:

@@ -80,20 +80,29 @@ def safe_load(path: Path) -> Mapping:
             raise _refused(path, [match.group(1)]) from None
 
 
-def read_checkpoint(path: str | os.PathLike, trusted: bool = False) -> Mapping:
-    """The checkpoint at ``path``: through :func:`safe_load`, or fully unpickled when ``trusted`` (only for a
-    file you trust)."""
+def checkpoint_file(path: str | os.PathLike, what: str = "checkpoint") -> Path:
+    """``path`` as a ``Path`` when it is a file, else a ``FileNotFoundError`` naming ``what`` and the path."""
     path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} not found: {path} (weights are never downloaded)")
+    return path
+
+
+def read_checkpoint(path: str | os.PathLike, trusted: bool = False, what: str = "checkpoint") -> Mapping:
+    """The checkpoint at ``path`` (:func:`checkpoint_file` names a missing one as ``what``): through
+    :func:`safe_load`, or fully unpickled when ``trusted`` (only for a file you trust)."""
+    path = checkpoint_file(path, what)
     if trusted:
         return torch.load(path, map_location="cpu", weights_only=False)
     return safe_load(path)
 
 
-def extract_state_dict(checkpoint: Mapping) -> Mapping[str, torch.Tensor]:
-    """The weights of an mmengine checkpoint (``{"state_dict": ...}``) or of a bare state dict."""
+def extract_state_dict(checkpoint: Mapping, path: str | os.PathLike) -> Mapping[str, torch.Tensor]:
+    """The weights of an mmengine checkpoint (``{"state_dict": ...}``) or of a bare state dict; ``path`` names
+    the file in the error."""
     state = checkpoint.get("state_dict", checkpoint)
     if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise ValueError("checkpoint: expected a dict of tensors, or a dict with a 'state_dict' of tensors")
+        raise ValueError(f"{path}: checkpoint: expected a dict of tensors, or a dict with a 'state_dict' of tensors")
     return state
 
 

@@ -272,13 +272,7 @@ def load_mmpose_weights(
     file you trust).
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"mmpose checkpoint not found: {path}")
-    checkpoint = read_checkpoint(path, trusted=trusted)
-    try:
-        source = extract_state_dict(checkpoint)
-    except ValueError as err:
-        raise ValueError(f"{path}: {err}") from None
+    source = extract_state_dict(read_checkpoint(path, trusted=trusted, what="mmpose checkpoint"), path)
     converted, report = convert_mmpose_state_dict(source, model, keypoint_sources, src_input_size, path=path)
     model.load_state_dict(converted)
     log.info(

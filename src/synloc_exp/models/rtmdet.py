@@ -27,7 +27,6 @@ import logging
 import math
 import os
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import torch
@@ -342,10 +341,8 @@ def load_mmdet_weights(
     (torch's safe loader, numpy arrays allowed); ``trusted``: unpickle anything (only for a file you trust).
     Returns {model key: checkpoint key}.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"mmdet checkpoint not found: {path} (weights are never downloaded)")
-    state, origin = convert_mmdet_state_dict(extract_state_dict(read_checkpoint(path, trusted=trusted)), class_rows)
+    checkpoint = read_checkpoint(path, trusted=trusted, what="mmdet checkpoint")
+    state, origin = convert_mmdet_state_dict(extract_state_dict(checkpoint, path), class_rows)
     check_state_dict(model.state_dict(), state, path, KEY_MAP_HINT)
     model.load_state_dict(state)
     log.info("loaded mmdet RTMDet weights from %s (%d tensors, class rows %s)", path, len(state), class_rows)
@@ -361,19 +358,16 @@ def load_backbone_weights(backbone: nn.Module, path: str | os.PathLike, trusted:
     detector (keys under ``bbox_head.``) was trained on BGR input: its stem is permuted for RGB as in
     :func:`load_mmdet_weights`.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"detector backbone_weights: {path} does not exist (weights are never downloaded)")
-    ckpt = read_checkpoint(path, trusted=trusted)
+    ckpt = read_checkpoint(path, trusted=trusted, what="detector backbone_weights")
     if isinstance(ckpt, Mapping) and "state_dict" not in ckpt and isinstance(ckpt.get("model"), Mapping):
         ckpt = ckpt["model"]
-    state = {k.removeprefix("module."): v for k, v in extract_state_dict(ckpt).items()}
+    state = {k.removeprefix("module."): v for k, v in extract_state_dict(ckpt, path).items()}
     if any(k.startswith("backbone.") for k in state):
         bgr = any(k.startswith("bbox_head.") for k in state)
         state = {k.removeprefix("backbone."): v for k, v in state.items() if k.startswith("backbone.")}
-        if bgr and STEM_KEY.removeprefix("backbone.") in state:
-            key = STEM_KEY.removeprefix("backbone.")
-            state[key] = bgr_to_rgb_stem(state[key])
+        stem = STEM_KEY.removeprefix("backbone.")
+        if bgr and stem in state:
+            state[stem] = bgr_to_rgb_stem(state[stem])
     check_state_dict(backbone.state_dict(), state, path, " (a backbone of another size?)")
     backbone.load_state_dict(state)
     log.info("loaded backbone weights from %s (%d tensors)", path, len(state))

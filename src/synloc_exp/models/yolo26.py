@@ -61,7 +61,7 @@ from typing import Any, NamedTuple
 import torch
 from torch import nn
 
-from synloc_exp.models.checkpoint_io import check_state_dict, read_checkpoint
+from synloc_exp.models.checkpoint_io import check_state_dict, checkpoint_file, read_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -245,9 +245,7 @@ def load_ultralytics_weights(
     ``class_rows``: the COCO class rows kept, in order (default person, row 0; None keeps all, for a model with as
     many classes). The file is **unpickled** (module docstring): only for a checkpoint you trust.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"ultralytics checkpoint not found: {path} (weights are never downloaded)")
+    path = checkpoint_file(path, "ultralytics checkpoint")  # before the extra is needed to unpickle it
     import_ultralytics()  # the checkpoint pickles ultralytics' classes
     log.info("unpickling the ultralytics checkpoint %s (a trusted file: unpickling can run code)", path)
     ckpt = read_checkpoint(path, trusted=True)

@@ -244,18 +244,22 @@ def config_problems(cfg: DictConfig) -> list[str]:
     return problems
 
 
+def _task_name(cfg: DictConfig) -> str | None:
+    task = cfg.get("task")
+    return task.get("name") if isinstance(task, DictConfig) else None
+
+
 def trained_models(cfg: DictConfig) -> list[str]:
     """The models (``detector``, ``pose``) the task trains, or may train through the stage cache: the training
     tasks their own, an experiment every model it needs, ``localize`` the same unless given every checkpoint it
     needs (as :func:`~synloc_exp.tasks.localize.checkpoints` does)."""
-    task = cfg.get("task")
-    name = task.get("name") if isinstance(task, DictConfig) else None
+    name = _task_name(cfg)
     if name in ("train_detector", "train_pose"):
         return [name.removeprefix("train_")]
     if name not in ("experiment", "localize"):
         return []
     needed = [model for model, needs in (("detector", needs_detector), ("pose", needs_pose)) if needs(cfg)]
-    if name == "localize" and all(task.get(f"{model}_checkpoint") for model in needed):
+    if name == "localize" and all(cfg.task.get(f"{model}_checkpoint") for model in needed):
         return []
     return needed
 
@@ -281,8 +285,7 @@ def extras_problems(cfg: DictConfig) -> list[str]:
     no ultralytics checkpoint (an mmdet ``.pth`` given by hand)."""
     if OmegaConf.select(cfg, "detector.net._target_", default=None) != YOLO26_TARGET:
         return []
-    task = cfg.get("task")
-    name = task.get("name") if isinstance(task, DictConfig) else None
+    name = _task_name(cfg)
     problems = []
     builds = name == "train_detector" or (name in ("experiment", "localize") and needs_detector(cfg))
     if builds and not ultralytics_available():
