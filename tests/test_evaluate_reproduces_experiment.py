@@ -84,7 +84,10 @@ def test_evaluate_with_the_val_predictions_reproduces_the_experiment(workspace, 
 def test_the_gt_arm_scores_something(workspace):
     root, _, _ = workspace
     metrics = json.loads((root / "GT" / "metrics.json").read_text())
-    assert metrics["test/map_locsim"] > 0 and not math.isnan(metrics["test/gc_pearson"])
+    # The one-epoch smoke pose model may match no athlete above the val-chosen threshold; the geometric
+    # consistency is reported all the same (its values: tests/test_evaluation_consistency.py).
+    assert metrics["test/map_locsim"] > 0
+    assert {"test/gc_num_matched", "test/gc_pearson", "test/gc_near_field_mae_px"} <= metrics.keys()
 
 
 def test_evaluate_accepts_the_experiments_metrics_file_as_val_metrics(workspace):

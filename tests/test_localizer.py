@@ -173,7 +173,7 @@ def test_baat_runs_the_coarse_pass_and_reports_iterations(dataset):
     localizer = OracleLocalizer(dataset, _settings("baat"), num_workers=0, progress=False)
     results = localizer.run(dataset)
     summary = localizer.stats.detection_summary()
-    assert summary["baat_iterations_per_frame"] >= 1
+    assert summary["baat_iterations_per_frame"] > 0  # frames where no box crosses a window edge need none
     assert summary["windows_per_frame"] <= len(sahi_grid(WIDTH, HEIGHT, SLICE, 0.2))
     assert evaluate_locsim(dataset.coco, results)["map_locsim"] > 0.9
 

@@ -121,13 +121,41 @@ def test_arenas_are_held_out_per_split(smoke_root):
         check_arena_splits({"train": [0, 1], "val": [1]}, 17)
 
 
-def test_arena_cameras_follow_the_benchmark():
-    for arena in (make_arena(0, index) for index in range(NUM_ARENAS)):
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_arena_cameras_stand_like_broadcast_cameras(seed):
+    heights = []
+    for arena in (make_arena(seed, index) for index in range(NUM_ARENAS)):
         position = camera_position(arena.camera_matrix)
         half_width = arena.pitch_width / 2
-        assert 6.0 <= position[2] <= 25.0
-        assert 5.0 <= -position[0] - half_width <= 25.0, "behind the near touchline"
+        heights.append(position[2])
+        assert position[2] == pytest.approx(arena.camera_height)
+        assert 5.0 <= position[2] <= 22.0
+        if arena.index % 6 not in (1, 5):
+            assert 6.0 <= position[2] <= 12.0
+        assert 3.0 <= -position[0] - half_width <= 15.0, "behind the near touchline"
         assert abs(position[1]) <= 6.0, "near the halfway line"
+        # Both touchlines in the frame's centre column: the far one in the upper part, the near one above
+        # the bottom edge.
+        yaw_point = position + 10.0 * (np.linalg.inv(-arena.camera_matrix[:, :3])[:, 2] * [1, 1, 0])
+        direction = (yaw_point - position)[:2] / np.linalg.norm((yaw_point - position)[:2])
+        lines = []
+        for x in (-half_width, half_width):
+            reach = (x - position[0]) / direction[0]
+            lines.append([x, position[1] + reach * direction[1], 0.0])
+        (u_near, v_near), (u_far, v_far) = project_to_image(
+            arena.camera_matrix, arena.dist_poly, np.array(lines), 960, 540
+        )
+        assert 0 <= v_far < 540 * 0.4 and v_far < v_near < 540, "far touchline high, near touchline in frame"
+        assert abs(u_near - 480) < 20 and abs(u_far - 480) < 20  # the centre column, up to the roll
+    assert 8.0 <= np.median(heights) <= 10.0
+    assert sum(h > 14.0 for h in heights) >= 2, "a few high cameras"
+    for split in ("val", "test", "challenge"):
+        assert min(heights[i] for i in DEFAULT_ARENA_SPLITS[split]) < 12.0, f"{split}: no low camera"
+
+
+def test_arena_cameras_follow_the_benchmark():
+    for arena in (make_arena(0, index) for index in range(NUM_ARENAS)):
+        half_width = arena.pitch_width / 2
         assert np.linalg.det(arena.camera_matrix[:, :3]) == pytest.approx(-1.0)
         # dist/undist exactly as the devkit's make_camera fits them from the lens.json-style polynomial.
         _, dist_poly, undist_poly = camera_from_lens(arena.camera_matrix, arena.lens)

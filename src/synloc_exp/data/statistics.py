@@ -1,54 +1,138 @@
-"""What a split holds, per annotation and per frame: box areas and heights, the pelvis-to-ground displacement
-and the distance to the camera, summarized as the figures ``task=inspect_data`` and ``task=generate_data`` log."""
+"""What a split holds, per annotation and per frame, in 4K-equivalent pixels: box sizes, COCO S/M/L, the
+distance to the camera, how the SAHI grid cuts the boxes and how high the cameras stand. ``task=inspect_data``
+and ``task=generate_data`` log these figures; ``statistics_table`` prints them side by side for several splits.
+
+Sizes are scaled to a 3840-pixel-wide frame (the release's 4K), so that a demo split (960x540) and a released
+split read on one scale; S/M/L use the annotation ``area`` (the visible segmentation, or the box area where a
+converted scene had none), as COCO AP_S/M/L and this project's evaluation do. Distances are 3D, from the
+camera centre to the athlete's ground point.
+"""
 
 from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
 from synloc_exp.geometry import camera_position
+from synloc_exp.tiling import partial_containment, sahi_grid
 
 # COCO's area ranges: small < 32^2 <= medium < 96^2 <= large.
 SMALL_AREA, LARGE_AREA = 32**2, 96**2
+UHD_WIDTH = 3840  # the release's frame width: sizes are given as if every frame were this wide
+# The paper's SAHI grid at 4K, scaled to each frame's width.
+UHD_SLICE, SLICE_OVERLAP = 1280, 0.2
+NEAR_FIELD = (7.0, 12.0)  # metres: the paper's near field (geometric consistency)
+LARGE_RADIUS = 18.0  # metres: within it a real athlete is COCO-large at 4K (area x d^2 = 2.98e6)
+LOW_CAMERA = 12.0  # metres: a camera below it sees near athletes large
+
+
+def _window_cuts(boxes_xyxy: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """(cut by at least one window edge, inside no window whole) of each box, on the frame's SAHI grid."""
+    scale = width / UHD_WIDTH
+    windows = sahi_grid(int(width), int(height), max(1, round(UHD_SLICE * scale)), SLICE_OVERLAP)
+    if not len(boxes_xyxy):
+        return np.zeros(0, bool), np.zeros(0, bool)
+    partial = partial_containment(windows.astype(np.float64), boxes_xyxy)
+    b, w = boxes_xyxy[None], windows[:, None]
+    inside = (b[..., 0] >= w[..., 0]) & (b[..., 1] >= w[..., 1]) & (b[..., 2] <= w[..., 2]) & (b[..., 3] <= w[..., 3])
+    return partial.any(axis=0), ~inside.any(axis=0)
 
 
 def split_statistics(dataset) -> dict[str, np.ndarray]:
-    """Per-annotation arrays: area, box height, pelvis-ground pixel displacement, distance to the camera (m)."""
-    people, area, height, displacement, distance = [], [], [], [], []
+    """Per-annotation and per-frame arrays of a split, sizes in 4K-equivalent pixels.
+
+    Per annotation: ``area``, ``height``, ``width`` (box), ``displacement`` (pelvis to ground keypoint),
+    ``distance`` (m), ``cut`` (partly inside a SAHI window), ``uncovered`` (inside no window whole).
+    Per frame: ``people`` and ``camera_height`` (m).
+    """
+    columns: dict[str, list] = {k: [] for k in ("area", "height", "width", "displacement", "distance", "cut")}
+    columns["uncovered"] = []
+    people, camera_height = [], []
     for index in range(len(dataset)):
-        anns = dataset.annotations(index)
+        meta = dataset.meta(index)
+        anns = meta["annotations"]
+        scale = UHD_WIDTH / float(meta["width"])
         people.append(len(anns))
-        centre = camera_position(dataset.calibration(index)["camera_matrix"])
-        for ann in anns:
-            area.append(ann.get("area", ann["bbox"][2] * ann["bbox"][3]))
-            height.append(ann["bbox"][3])
+        centre = camera_position(meta["camera_matrix"])
+        camera_height.append(float(centre[2]))
+        boxes = np.array([a["bbox"] for a in anns], dtype=np.float64).reshape(-1, 4)
+        cut, uncovered = _window_cuts(
+            np.concatenate([boxes[:, :2], boxes[:, :2] + boxes[:, 2:]], axis=1), meta["width"], meta["height"]
+        )
+        columns["cut"] += cut.tolist()
+        columns["uncovered"] += uncovered.tolist()
+        for ann, (_, _, w, h) in zip(anns, boxes, strict=True):
+            columns["area"].append(ann.get("area", w * h) * scale**2)
+            columns["height"].append(h * scale)
+            columns["width"].append(w * scale)
             kp = np.asarray(ann["keypoints"], dtype=np.float64).reshape(-1, 3)
-            displacement.append(float(np.linalg.norm(kp[1, :2] - kp[0, :2])))
+            columns["displacement"].append(float(np.linalg.norm(kp[1, :2] - kp[0, :2])) * scale)
             x, y = ann["position_on_pitch"]
-            distance.append(float(np.linalg.norm(np.array([x, y, 0.0]) - centre)))
-    return {
-        "people": np.asarray(people, dtype=np.int64),
-        "area": np.asarray(area, dtype=np.float64),
-        "height": np.asarray(height, dtype=np.float64),
-        "displacement": np.asarray(displacement, dtype=np.float64),
-        "distance": np.asarray(distance, dtype=np.float64),
-    }
+            columns["distance"].append(float(np.linalg.norm(np.array([x, y, 0.0]) - centre)))
+    stats = {k: np.asarray(v, dtype=bool if k in ("cut", "uncovered") else np.float64) for k, v in columns.items()}
+    stats["people"] = np.asarray(people, dtype=np.int64)
+    stats["camera_height"] = np.asarray(camera_height, dtype=np.float64)
+    return stats
 
 
-def summarize(stats: dict[str, np.ndarray], prefix: str) -> dict[str, float]:
-    people, area = stats["people"], stats["area"]
-    n = max(len(area), 1)
+def summarize(stats: Mapping[str, np.ndarray], prefix: str) -> dict[str, float]:
+    """The split's figures as ``<prefix>/<name>`` metrics (NaN where a split has no annotation)."""
+    people, area, distance, height = stats["people"], stats["area"], stats["distance"], stats["height"]
+    cameras = np.unique(stats["camera_height"].round(3))
+
+    def share(mask) -> float:
+        return float(np.mean(mask)) if len(area) else float("nan")
+
+    def pick(values, fn) -> float:
+        return float(fn(values)) if len(values) else float("nan")
+
+    lo, hi = NEAR_FIELD
     metrics = {
-        f"{prefix}/images": float(len(people)),
-        f"{prefix}/people": float(people.sum()),
-        f"{prefix}/people_per_image_mean": float(people.mean()) if len(people) else 0.0,
-        f"{prefix}/people_per_image_min": float(people.min()) if len(people) else 0.0,
-        f"{prefix}/people_per_image_max": float(people.max()) if len(people) else 0.0,
-        f"{prefix}/share_small": float((area < SMALL_AREA).sum() / n),
-        f"{prefix}/share_medium": float(((area >= SMALL_AREA) & (area < LARGE_AREA)).sum() / n),
-        f"{prefix}/share_large": float((area >= LARGE_AREA).sum() / n),
+        "images": float(len(people)),
+        "people": float(people.sum()),
+        "people_per_image_mean": pick(people, np.mean),
+        "people_per_image_min": pick(people, np.min),
+        "people_per_image_max": pick(people, np.max),
+        "share_images_under_10_people": pick(people < 10, np.mean),
+        "share_small": share(area < SMALL_AREA),
+        "share_medium": share((area >= SMALL_AREA) & (area < LARGE_AREA)),
+        "share_large": share(area >= LARGE_AREA),
+        "box_height_p5_px": pick(height, lambda v: np.percentile(v, 5)),
+        "box_height_median_px": pick(height, np.median),
+        "box_height_p95_px": pick(height, lambda v: np.percentile(v, 95)),
+        "box_height_p99_px": pick(height, lambda v: np.percentile(v, 99)),
+        "box_height_max_px": pick(height, np.max),
+        "width_over_height_median": pick(stats["width"] / np.maximum(height, 1e-9), np.median),
+        "area_over_height2_median": pick(area / np.maximum(height, 1e-9) ** 2, np.median),
+        "displacement_median_px": pick(stats["displacement"], np.median),
+        "distance_min_m": pick(distance, np.min),
+        "distance_p1_m": pick(distance, lambda v: np.percentile(v, 1)),
+        "distance_median_m": pick(distance, np.median),
+        "distance_max_m": pick(distance, np.max),
+        f"share_within_{LARGE_RADIUS:g}m": share(distance < LARGE_RADIUS),
+        f"share_{lo:g}_{hi:g}m": share((distance >= lo) & (distance < hi)),
+        "share_cut_by_window": share(stats["cut"]),
+        "share_in_no_window": share(stats["uncovered"]),
+        "cameras": float(len(cameras)),
+        "camera_height_min_m": pick(cameras, np.min),
+        "camera_height_median_m": pick(stats["camera_height"], np.median),
+        "camera_height_max_m": pick(cameras, np.max),
+        f"cameras_below_{LOW_CAMERA:g}m": float((cameras < LOW_CAMERA).sum()),
     }
-    if len(area):
-        metrics[f"{prefix}/box_height_median_px"] = float(np.median(stats["height"]))
-        metrics[f"{prefix}/displacement_median_px"] = float(np.median(stats["displacement"]))
-        metrics[f"{prefix}/distance_max_m"] = float(stats["distance"].max())
-    return metrics
+    return {f"{prefix}/{k}": v for k, v in metrics.items()}
+
+
+def statistics_table(columns: Mapping[str, Mapping[str, float]], names: Sequence[str] | None = None) -> str:
+    """A markdown table: one row per figure, one column per summarized split (``{title: summarize(...)}``)."""
+    titles = list(columns)
+    per_title = {t: {k.split("/", 1)[1]: v for k, v in columns[t].items()} for t in titles}
+    keys = list(names) if names else list(dict.fromkeys(k for t in titles for k in per_title[t]))
+    lines = ["| | " + " | ".join(titles) + " |", "|---|" + "---|" * len(titles)]
+    for key in keys:
+        cells = []
+        for title in titles:
+            value = per_title[title].get(key, float("nan"))
+            cells.append("--" if not np.isfinite(value) else f"{value:.4g}")
+        lines.append(f"| {key} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

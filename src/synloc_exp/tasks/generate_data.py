@@ -7,7 +7,7 @@ import logging
 from omegaconf import DictConfig, OmegaConf
 
 from synloc_exp.data.dataset import SynLocDataset, dataset_fingerprint
-from synloc_exp.data.statistics import split_statistics, summarize
+from synloc_exp.data.statistics import split_statistics, statistics_table, summarize
 from synloc_exp.data.synthetic import MANIFEST, ensure_dataset
 from synloc_exp.reporting.visualize import montage
 
@@ -23,15 +23,15 @@ def run(cfg: DictConfig, tracker) -> dict[str, float]:
     tracker.set_tags({"data_root": str(root)})
     tracker.log_artifact(root / MANIFEST)
     metrics: dict[str, float] = {}
+    columns: dict[str, dict[str, float]] = {}
     for split in splits:
         dataset = SynLocDataset(root, split)
-        metrics.update(summarize(split_statistics(dataset), split))
+        columns[split] = summarize(split_statistics(dataset), split)
+        metrics.update(columns[split])
         tracker.set_tags({f"data_fingerprint.{split}": dataset_fingerprint(root, split)})
         if len(dataset) and cfg.task.montage_frames:
             tracker.log_figure(
                 montage(dataset, n=min(int(cfg.task.montage_frames), len(dataset))), f"montage_{split}.png"
             )
-    for key, value in metrics.items():
-        log.info("%s = %.4g", key, value)
-    log.info("synthetic benchmark: %s", root)
+    log.info("synthetic benchmark: %s; sizes in 4K-equivalent pixels:\n%s", root, statistics_table(columns))
     return metrics

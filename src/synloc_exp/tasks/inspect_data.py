@@ -1,4 +1,5 @@
-"""``task=inspect_data``: validate one split and log its statistics and plots."""
+"""``task=inspect_data``: validate one split, print its statistics (4K-equivalent sizes, distances, cameras) and
+log them with its plots."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from synloc_exp.data.sources import data_root, open_split, split_fingerprint
-from synloc_exp.data.statistics import split_statistics, summarize
+from synloc_exp.data.statistics import split_statistics, statistics_table, summarize
 from synloc_exp.reporting.figures import statistics_figure
 from synloc_exp.reporting.visualize import montage
 
@@ -31,6 +32,5 @@ def run(cfg: DictConfig, tracker) -> dict[str, float]:
     tracker.log_figure(statistics_figure(stats, f"{cfg.data.name} / {split}"), f"inspect_{split}.png")
     if len(dataset):
         tracker.log_figure(montage(dataset, n=min(4, len(dataset))), f"montage_{split}.png")
-    for key, value in metrics.items():
-        log.info("%s = %.4g", key, value)
+    log.info("%s / %s, sizes in 4K-equivalent pixels:\n%s", cfg.data.name, split, statistics_table({split: metrics}))
     return metrics

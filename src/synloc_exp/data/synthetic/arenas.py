@@ -36,6 +36,16 @@ EXAMPLE_LENS = {
 }
 
 NUM_ARENAS = 17
+# Camera placement, as broadcast installations stand (the real example: 8.8 m high, 11.8 m behind the near
+# touchline). Heights by the arena's index, so that every held-out split of the default arena sets (val 11-12,
+# test 13-14, challenge 15-16) has a camera below 12 m and the test split a low one that sees the near field
+# (7-12 m): index % 6 == 5 a high camera (14-22 m), index % 6 == 1 a low one (5-6 m), the others 6-12 m
+# (a triangular law peaking at 8 m, median 8.5 m).
+HIGH_CAMERA_HEIGHT = (14.0, 22.0)
+LOW_CAMERA_HEIGHT = (5.0, 6.0)
+CAMERA_HEIGHT = (6.0, 8.0, 12.0)  # (low, mode, high) of the triangular law
+CAMERA_CYCLE = 6
+CAMERA_BACK = (3.0, 15.0)  # metres behind the near touchline
 ARENA_TAG = 0x5A7E0A  # separates the arenas' random streams from the frames' ones
 
 # FIFA pitch markings (metres).
@@ -127,10 +137,13 @@ def look_at_camera(position, yaw: float, tilt: float, roll: float = 0.0) -> np.n
 
 
 def _aim(position, lens_cam, half_sign: float, pitch_length: float, pitch_width: float, rng: np.random.Generator):
-    """Yaw and tilt covering the seen half: the halfway line near one side edge, the far corner if it fits.
+    """Yaw and tilt covering the seen half, or ``None`` when the lens cannot hold both touchlines.
 
-    Headings are measured from +x; the viewer's left is +y, so the y < 0 half (half_sign = 1) puts the
-    halfway line at the left edge.
+    Horizontally: the halfway line near one side edge, the far corner if it fits. Headings are measured from
+    +x; the viewer's left is +y, so the y < 0 half (half_sign = 1) puts the halfway line at the left edge.
+    Vertically, as broadcast installations are aimed: the far touchline in the upper part of the frame and
+    the near touchline in frame (above the bottom edge, in the centre column); a camera tilted down far
+    enough to see the near touchline whose far touchline then leaves the frame is refused.
     """
     undist_poly = lens_cam[2]
     half_fov = np.polyval(undist_poly, 0.5)  # angle at the left/right image edge (radians)
@@ -144,12 +157,17 @@ def _aim(position, lens_cam, half_sign: float, pitch_length: float, pitch_width:
     if yaw - half_fov > corner:
         yaw = (yaw + corner + half_fov) / 2
     yaw *= half_sign
-    # The far touchline point of the centre column lands at a random height in the upper part of the frame:
-    # it lies in the camera's vertical plane, so its angle above the optical axis is undist(|v|).
-    target_v = rng.uniform(0.17, 0.24)
-    reach = (far_x - position[0]) / max(np.cos(yaw), 1e-3)
-    depression = np.arctan2(position[2], reach)
-    tilt = depression + np.polyval(undist_poly, target_v)
+    # Touchline points of the centre column lie in the camera's vertical plane: their angle from the
+    # optical axis is undist(|v|), with v normalized by the width (the frame's half height is 9 / 32).
+    half_height = 9 / 32
+    cosine = max(np.cos(yaw), 1e-3)
+    far_depression = np.arctan2(position[2], (far_x - position[0]) / cosine)
+    near_depression = np.arctan2(position[2], max(-far_x - position[0], 0.5) / cosine)
+    tilt = far_depression + np.polyval(undist_poly, rng.uniform(0.17, 0.26))
+    near_lowest = np.polyval(undist_poly, rng.uniform(0.6, 0.9) * half_height)  # below the axis
+    tilt = max(tilt, near_depression - near_lowest)
+    if tilt - far_depression > np.polyval(undist_poly, 0.95 * half_height):
+        return None  # the far touchline would leave the top of the frame
     return yaw, tilt
 
 
@@ -221,18 +239,24 @@ def make_arena(seed: int, index: int) -> Arena:
     rng = np.random.default_rng(seed_sequence(seed, ARENA_TAG, index))
     pitch_length, pitch_width = rng.uniform(100.0, 110.0), rng.uniform(64.0, 72.0)
     half_sign = float(rng.choice([-1.0, 1.0]))
-    for _ in range(100):
+    for _ in range(200):
         lens = sample_lens(rng)
-        height, back = rng.uniform(6.0, 25.0), rng.uniform(5.0, 25.0)
+        if index % CAMERA_CYCLE in (1, CAMERA_CYCLE - 1):
+            height = rng.uniform(*(LOW_CAMERA_HEIGHT if index % CAMERA_CYCLE == 1 else HIGH_CAMERA_HEIGHT))
+        else:
+            height = rng.triangular(*CAMERA_HEIGHT)
+        back = rng.uniform(*CAMERA_BACK)
         position = np.array([-(pitch_width / 2 + back), half_sign * rng.uniform(-6.0, 6.0), height])
         lens_cam = camera_from_lens(np.eye(4), lens)
-        yaw, tilt = _aim(position, lens_cam, half_sign, pitch_length, pitch_width, rng)
-        camera = look_at_camera(position, yaw, tilt, np.radians(rng.normal(0.0, 0.8)))
+        aim = _aim(position, lens_cam, half_sign, pitch_length, pitch_width, rng)
+        if aim is None:
+            continue
+        camera = look_at_camera(position, *aim, np.radians(rng.normal(0.0, 0.8)))
         _, dist_poly, undist_poly = camera_from_lens(camera, lens)
         if _fit_error(camera, dist_poly, undist_poly) < 2e-3:
             break
-    else:  # pragma: no cover - the lens family fits far better than 2 mm
-        raise RuntimeError(f"arena {index}: no lens of the family gave a consistent dist/undist fit")
+    else:  # pragma: no cover - tried for every arena of seeds 0-99
+        raise RuntimeError(f"arena {index}: no camera of the family saw both touchlines with a consistent lens fit")
     arena = Arena(
         index=index,
         camera_matrix=camera,
@@ -242,8 +266,8 @@ def make_arena(seed: int, index: int) -> Arena:
         pitch_length=pitch_length,
         pitch_width=pitch_width,
         half_sign=half_sign,
-        camera_height=height,
-        camera_back=back,
+        camera_height=float(height),
+        camera_back=float(back),
         look=_sample_look(rng),
     )
     arena.key = f"{seed}:{index}"

@@ -1,7 +1,7 @@
 """The embedded default benchmark: procedural SynLoc frames in the exact released format.
 
 ``generate`` writes ``<root>/<split>/NNNNNN.jpg`` and ``<root>/annotations/<split>.json`` with every field of
-the release. Each frame is an arena (a held-out set per split, as in SynLoc) with 10-30 articulated people
+the release. Each frame is an arena (a held-out set per split, as in SynLoc) with 6-24 articulated people
 (two teams, goalkeepers, referees, bystanders) placed on and around its pitch and rendered through the
 arena's real camera model, back to front. ``bbox`` and ``area`` come from each person's visible pixels; the
 pelvis is a joint of the figure and ``pelvis_ground`` its vertical projection onto z = 0.
@@ -59,7 +59,7 @@ from synloc_exp.io import atomic_write, config_hash, read_json, write_json
 
 log = logging.getLogger(__name__)
 
-GENERATOR_VERSION = 2  # part of the dataset key: bump when the rendering changes
+GENERATOR_VERSION = 3  # part of the dataset key: bump when the rendering changes
 SPLITS = ("train", "val", "test", "challenge")
 DEFAULT_ARENA_SPLITS = {
     "train": list(range(0, 11)),
@@ -86,7 +86,7 @@ BRIGHT_COLOURS = np.array(
 )
 HAIR_COLOURS = np.array([[25, 20, 18], [60, 40, 25], [110, 75, 40], [200, 170, 110], [140, 140, 140]], np.float64)
 POSE_WEIGHTS = {
-    PLAYER: {"running": 0.35, "walking": 0.25, "standing": 0.22, "leaning": 0.12, "crouching": 0.06},
+    PLAYER: {"running": 0.22, "walking": 0.34, "standing": 0.3, "leaning": 0.09, "crouching": 0.05},
     GOALKEEPER: {"keeper": 0.6, "standing": 0.25, "walking": 0.15},
     REFEREE: {"running": 0.3, "walking": 0.35, "standing": 0.35},
     BYSTANDER: {"standing": 0.55, "arms_folded": 0.3, "walking": 0.1, "crouching": 0.05},
@@ -97,8 +97,11 @@ POSE_WEIGHTS = {
 class SceneSettings:
     """What a frame holds and how it is finished (everything but the size, the seed and the arenas)."""
 
-    people: tuple[int, int] = (10, 30)  # people per frame, all roles, inclusive
-    bystanders: tuple[int, int] = (0, 4)
+    people: tuple[int, int] = (6, 24)  # people per frame, all roles, inclusive
+    bystanders: tuple[int, int] = (0, 3)  # behind the far touchline and the goal line
+    near_side: tuple[int, int] = (0, 2)  # substitutes and staff by the near touchline (the technical area)
+    near_side_prob: float = 0.5  # chance that a frame has anyone there
+    near_third: float = 0.07  # share of the players in the third of the pitch nearest the camera
     cluster_prob: float = 0.45  # chance of a tight cluster (a duel, a set piece) in a frame
     supersample: int = 2  # people are drawn at this multiple of the frame size, then area-downsampled
     jpeg_quality: int = 90
@@ -109,6 +112,13 @@ class SceneSettings:
         lo, hi = self.people
         if not 1 <= lo <= hi <= 250:
             raise ValueError(f"people: expected 1 <= min <= max <= 250, got {self.people}")
+        for name in ("bystanders", "near_side"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ValueError(f"{name}: expected 0 <= min <= max, got {getattr(self, name)}")
+        for name in ("near_side_prob", "near_third", "cluster_prob"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name}: expected a probability in [0, 1], got {getattr(self, name)}")
         if self.supersample < 1:
             raise ValueError(f"supersample: expected an integer >= 1, got {self.supersample}")
         if not 1 <= self.jpeg_quality <= 100:
@@ -150,14 +160,19 @@ _CACHE = _Cache()
 
 
 def _walkable_ground(arena: Arena, width: int, height: int, step: float = 0.5) -> dict[str, np.ndarray]:
-    """Ground points (0.5 m grid) where a standing person is in the frame, by region (pitch, touchline...)."""
+    """Ground points (0.5 m grid) in the frame, by region (pitch, its near third, touchlines, near side...).
+
+    A person stands where the ground point is in the frame; the body may leave it (cut by the frame's edge),
+    as the release keeps them: the devkit's ``make_coco.py`` annotates every human of a scene, with no test
+    of the frame or of visibility. Only people whose ground point leaves the frame are not placed, since no
+    keypoint in the image can localize them.
+    """
     look = arena.look
     hl, hw = arena.pitch_length / 2, arena.pitch_width / 2
     xs = np.arange(-hw - 14.0, hw + look["board_distance"] - 0.5, step)
     ys = np.arange(-hl - look["board_end_distance"] + 0.5, hl + look["board_end_distance"] - 0.5, step)
     gx, gy = np.meshgrid(xs, ys)
     feet = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
-    heads = feet + [0.0, 0.0, 1.7]
     ok = np.ones(len(feet), bool)
     camera = arena.camera_matrix
     centre = arena.camera_position
@@ -165,17 +180,22 @@ def _walkable_ground(arena: Arena, width: int, height: int, step: float = 0.5) -
     ok &= np.hypot(feet[:, 0] - centre[0], feet[:, 1] - centre[1]) > 3.0
     rotation_z = np.sign(np.linalg.det(camera[:, :3])) * (feet @ camera[2, :3] + camera[2, 3])
     ok &= rotation_z > 1.0
-    for points in (feet, heads):
-        uv = np.full((len(points), 2), -1e9)
-        uv[ok] = project_to_image(camera, arena.dist_poly, points[ok], width, height)
-        ok &= (uv[:, 0] >= 0) & (uv[:, 0] <= width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= height - 1)
+    uv = np.full((len(feet), 2), -1e9)
+    uv[ok] = project_to_image(camera, arena.dist_poly, feet[ok], width, height)
+    ok &= (uv[:, 0] >= 0) & (uv[:, 0] <= width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= height - 1)
     xy = feet[ok, :2]
     ax, ay = np.abs(xy[:, 0]), np.abs(xy[:, 1])
     on_pitch = (ax <= hw) & (ay <= hl)
+    near = xy[:, 0] < 0
     return {
-        "pitch": xy[on_pitch],
+        "pitch": xy[on_pitch & (xy[:, 0] >= -hw / 3)],
+        "near_third": xy[on_pitch & (xy[:, 0] < -hw / 3)],
         "touchline": xy[(xy[:, 0] > hw + 0.3) & (xy[:, 0] < hw + 2.0) & (ay < hl)],
-        "outside": xy[~on_pitch & ((ax > hw + 1.0) | (ay > hl + 1.0))],
+        "near_touchline": xy[near & (ax > hw + 0.3) & (ax < hw + 2.0) & (ay < hl)],
+        # The technical area and the warm-up strip: between the near touchline and the camera's stand,
+        # along the halfway line.
+        "near_side": xy[near & (ax > hw + 1.0) & (ax < hw + 6.0) & (ay < 25.0)],
+        "outside": xy[~on_pitch & ~near & ((ax > hw + 1.0) | (ay > hl + 1.0))],
         "box": xy[on_pitch & (ay > hl - 16.5) & (xy[:, 1] * arena.half_sign < 0) & (ax < 20.0)],
     }
 
@@ -228,8 +248,8 @@ def _kit(shirt, shorts, socks, skin, hair, boots, long_sleeves=False, trousers=F
 def _sample_pose(rng: np.random.Generator, kind: str) -> dict[str, float]:
     u = rng.uniform
     pose = dict.fromkeys(POSE_FIELDS, 0.0)
-    pose.update(abduct_l=u(0, 0.1), abduct_r=u(0, 0.1), twist=rng.normal(0, 0.15), arm_out_l=u(0.05, 0.25))
-    pose.update(arm_out_r=u(0.05, 0.25), toe_point=0.2)
+    pose.update(abduct_l=u(0, 0.08), abduct_r=u(0, 0.08), twist=rng.normal(0, 0.15), arm_out_l=u(0.03, 0.15))
+    pose.update(arm_out_r=u(0.03, 0.15), toe_point=0.2)
     front, back = ("l", "r") if rng.random() < 0.5 else ("r", "l")
     if kind in ("standing", "arms_folded"):
         pose.update({f"hip_{front}": u(-0.05, 0.2), f"hip_{back}": u(-0.15, 0.05), "lean": u(-0.05, 0.12)})
@@ -269,53 +289,55 @@ def _sample_pose(rng: np.random.Generator, kind: str) -> dict[str, float]:
     return pose
 
 
-def _roles(rng: np.random.Generator, settings: SceneSettings, ground: dict[str, np.ndarray]) -> list[str]:
+def _roles(rng: np.random.Generator, settings: SceneSettings, ground: dict[str, np.ndarray]) -> list[tuple[str, str]]:
+    """(role, ground region) of each person of a frame: officials and people off the pitch first, then players."""
     total = int(rng.integers(settings.people[0], settings.people[1] + 1))
-    roles = [REFEREE]
-    if len(ground["touchline"]) and rng.random() < 0.6:
-        roles.append(REFEREE)  # an assistant referee on the far touchline
+    people = [(REFEREE, "pitch")]
+    for line, chance in (("touchline", 0.6), ("near_touchline", 0.4)):  # the assistant referees
+        if len(ground[line]) and rng.random() < chance:
+            people.append((REFEREE, line))
     if len(ground["box"]) and rng.random() < 0.8:
-        roles.append(GOALKEEPER)
-    lo, hi = settings.bystanders
-    if len(ground["outside"]):
-        roles += [BYSTANDER] * int(rng.integers(lo, hi + 1))
-    roles = roles[:total]
-    return roles + [PLAYER] * (total - len(roles))
+        people.append((GOALKEEPER, "box"))
+    for region, (lo, hi), chance in (
+        ("near_side", settings.near_side, settings.near_side_prob),
+        ("outside", settings.bystanders, 1.0),
+    ):
+        if len(ground[region]) and rng.random() < chance:
+            people += [(BYSTANDER, region)] * int(rng.integers(lo, hi + 1))
+    people = people[:total]
+    return people + [(PLAYER, "pitch")] * (total - len(people))
 
 
-def _positions(rng, roles: list[str], ground: dict[str, np.ndarray], settings: SceneSettings) -> np.ndarray:
-    """(P, 2) ground positions: players spread and gathered around the play, a cluster now and then."""
-    pitch = ground["pitch"]
+def _positions(rng, people: list[tuple[str, str]], ground: dict[str, np.ndarray], settings: SceneSettings):
+    """(P, 2) ground positions: players spread and gathered around the play, a cluster now and then and a few
+    in the near third; everyone else in their own region."""
+    pitch = ground["pitch"] if len(ground["pitch"]) else ground["near_third"]
     taken: list[np.ndarray] = []
-    out = np.zeros((len(roles), 2))
-    players = [i for i, r in enumerate(roles) if r == PLAYER]
-    focus = _pick(rng, pitch, 1)[0] if len(pitch) else np.zeros(2)
+    out = np.zeros((len(people), 2))
+    players = [i for i, (role, _) in enumerate(people) if role == PLAYER]
     if players and len(pitch):
         wanted = len(players)
+        near_third = int(rng.binomial(wanted, settings.near_third)) if len(ground["near_third"]) else 0
         cluster: list[np.ndarray] = []
         if rng.random() < settings.cluster_prob:
             centre = _pick(rng, pitch, 1)[0]
-            size = min(wanted, int(rng.integers(3, 7)))
+            size = min(wanted - near_third, int(rng.integers(3, 7)))
             cluster = _separate(centre + rng.normal(0, 0.9, (40, 2)), [], size, 0.45)
         # Half of the others near the play (the walkable grid keeps them in the frame), half anywhere.
+        focus = _pick(rng, pitch, 1)[0]
         near = pitch[np.linalg.norm(pitch - focus, axis=1) < 15.0]
-        pool = np.concatenate([_pick(rng, near if len(near) else pitch, 3 * wanted), _pick(rng, pitch, 3 * wanted)])
-        pool = pool[rng.permutation(len(pool))]
-        chosen = cluster + _separate(pool, cluster, wanted - len(cluster), 0.8)
+        rest = wanted - near_third - len(cluster)
+        pool = np.concatenate([_pick(rng, near if len(near) else pitch, 3 * rest), _pick(rng, pitch, 3 * rest)])
+        chosen = cluster + _separate(pool[rng.permutation(len(pool))], cluster, rest, 0.8)
+        chosen += _separate(_pick(rng, ground["near_third"], 6 * near_third), chosen, near_third, 0.8)
         for slot, point in zip(players, chosen, strict=False):
             out[slot] = point
             taken.append(point)
-        players = players[len(chosen) :]
-    region = {GOALKEEPER: "box", REFEREE: "pitch", BYSTANDER: "outside", PLAYER: "pitch"}
-    first_referee = True
-    for i, role in enumerate(roles):
+        players = players[len(chosen) :]  # those the separation could not place: anywhere on the pitch
+    for i, (role, region) in enumerate(people):
         if role == PLAYER and i not in players:
             continue
-        name = region[role]
-        if role == REFEREE and not first_referee:
-            name = "touchline"
-        first_referee = first_referee and role != REFEREE
-        source = ground[name] if len(ground[name]) else pitch
+        source = ground[region] if len(ground[region]) else pitch
         point = _separate(_pick(rng, source, 30), taken, 1, 0.8) or [_pick(rng, source, 1)[0]]
         out[i] = point[0]
         taken.append(point[0])
@@ -324,8 +346,9 @@ def _positions(rng, roles: list[str], ground: dict[str, np.ndarray], settings: S
 
 def _people(rng: np.random.Generator, arena: Arena, ground, settings: SceneSettings):
     """Roles, (P, 25, 3) world points of the figures, (P,) statures and (P, 8, 3) lit part colours."""
-    roles = _roles(rng, settings, ground)
-    positions = _positions(rng, roles, ground, settings)
+    people = _roles(rng, settings, ground)
+    roles = [role for role, _ in people]
+    positions = _positions(rng, people, ground, settings)
     count = len(roles)
     stature = np.clip(rng.normal(1.80, 0.075, count), 1.6, 2.0)
     kinds = [rng.choice(list(POSE_WEIGHTS[r]), p=list(POSE_WEIGHTS[r].values())) for r in roles]

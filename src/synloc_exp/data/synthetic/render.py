@@ -353,9 +353,12 @@ CAPSULES = (
 )
 CAPSULE_A = np.array([J[a] for a, _, _, _ in CAPSULES])
 CAPSULE_B = np.array([J[b] for _, b, _, _ in CAPSULES])
-CAPSULE_RADIUS = np.array([r for _, _, r, _ in CAPSULES])
+# The radii above drew bodies 20 % too wide (box width / height 0.47 and visible area / height^2 0.21 against the
+# real example scene's 0.38 and 0.166, ../shared/reference/synloc-statistics.md); they are thinned as a whole.
+BODY_THINNING = 0.8
+CAPSULE_RADIUS = BODY_THINNING * np.array([r for _, _, r, _ in CAPSULES])
 CAPSULE_PART = np.array([p for _, _, _, p in CAPSULES])
-FOOT_RADIUS = 0.026
+FOOT_RADIUS = BODY_THINNING * 0.026  # the boots' capsule: the lowest point of a foot
 
 
 def _vec(x, y, z) -> np.ndarray:
