@@ -66,32 +66,31 @@ def test_people_stand_where_real_people_stand(demo_root):
     assert near_side >= 20, "substitutes, staff and the near assistant referee"
 
 
+class _Frames:
+    """One 960x540 frame of a camera at (0, 0, 10) looking along -x, holding the given annotations."""
+
+    def __init__(self, anns):
+        self.anns = anns
+
+    def __len__(self):
+        return 1
+
+    def meta(self, index):
+        camera = np.array([[0.0, 1, 0, 0], [0, 0, -1, 10.0], [-1, 0, 0, 0]])
+        return {"width": 960, "height": 540, "camera_matrix": camera, "annotations": self.anns}
+
+
+def _person(bbox, area, pelvis, ground, position):
+    return {"bbox": bbox, "area": area, "keypoints": [[*pelvis, 1], [*ground, 1]], "position_on_pitch": position}
+
+
 def test_statistics_scale_to_4k_and_count_cut_boxes():
     """A 960-wide frame reads as a 3840-wide one: boxes x4, areas x16; a box across a window edge is cut."""
-
-    class Frames:
-        def __len__(self):
-            return 1
-
-        def meta(self, index):
-            camera = np.array([[0.0, 1, 0, 0], [0, 0, -1, 10.0], [-1, 0, 0, 0]])  # at (0, 0, 10) looking along -x
-            anns = [
-                {
-                    "bbox": [10, 10, 10, 30],
-                    "area": 200.0,
-                    "keypoints": [[15, 20, 1], [15, 40, 1]],
-                    "position_on_pitch": [-6.0, 8.0],
-                },
-                {
-                    "bbox": [300, 10, 40, 30],
-                    "area": 600.0,
-                    "keypoints": [[310, 20, 1], [310, 30, 1]],
-                    "position_on_pitch": [0.0, 0.0],
-                },
-            ]
-            return {"width": 960, "height": 540, "camera_matrix": camera, "annotations": anns}
-
-    stats = split_statistics(Frames())
+    anns = [
+        _person([10, 10, 10, 30], 200.0, (15, 20), (15, 40), [-6.0, 8.0]),
+        _person([300, 10, 40, 30], 600.0, (310, 20), (310, 30), [0.0, 0.0]),
+    ]
+    stats = split_statistics(_Frames(anns))
     np.testing.assert_allclose(stats["height"], [120, 120])
     np.testing.assert_allclose(stats["area"], [3200, 9600])
     np.testing.assert_allclose(stats["distance"], [np.sqrt(36 + 64 + 100), 10.0])
@@ -99,6 +98,10 @@ def test_statistics_scale_to_4k_and_count_cut_boxes():
     # The demo grid (slice 320, step 256): [300, 340] crosses the first window's right edge (320) but fits
     # the second ([256, 576]); [10, 20] lies inside the first.
     assert stats["cut"].tolist() == [False, True] and stats["uncovered"].tolist() == [False, False]
+    assert stats["at_edge"].tolist() == [False, False]
+    left = _person([0, 10, 5, 30], 90.0, (2, 20), (2, 40), [0, 0])
+    corner = _person([940, 500, 20, 40], 90.0, (950, 510), (950, 539), [0, 0])
+    assert split_statistics(_Frames([left, *anns, corner]))["at_edge"].tolist() == [True, False, False, True]
     m = summarize(stats, "x")
     assert m["x/share_large"] == 0.5 and m["x/share_small"] == 0.0  # 9600 >= 96^2, 3200 is medium
     assert m["x/share_within_18m"] == 1.0 and m["x/share_7_12m"] == 0.5

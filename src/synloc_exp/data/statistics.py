@@ -43,11 +43,12 @@ def split_statistics(dataset) -> dict[str, np.ndarray]:
     """Per-annotation and per-frame arrays of a split, sizes in 4K-equivalent pixels.
 
     Per annotation: ``area``, ``height``, ``width`` (box), ``displacement`` (pelvis to ground keypoint),
-    ``distance`` (m), ``cut`` (partly inside a SAHI window), ``uncovered`` (inside no window whole).
+    ``distance`` (m), ``cut`` (partly inside a SAHI window), ``uncovered`` (inside no window whole),
+    ``at_edge`` (the box touches the frame's edge: a person the frame cuts).
     Per frame: ``people`` and ``camera_height`` (m).
     """
     columns: dict[str, list] = {k: [] for k in ("area", "height", "width", "displacement", "distance", "cut")}
-    columns["uncovered"] = []
+    columns.update(uncovered=[], at_edge=[])
     people, camera_height = [], []
     for index in range(len(dataset)):
         meta = dataset.meta(index)
@@ -62,6 +63,9 @@ def split_statistics(dataset) -> dict[str, np.ndarray]:
         )
         columns["cut"] += cut.tolist()
         columns["uncovered"] += uncovered.tolist()
+        far = boxes[:, :2] + boxes[:, 2:]
+        edge = (boxes[:, 0] < 0.5) | (boxes[:, 1] < 0.5)
+        columns["at_edge"] += (edge | (far[:, 0] > meta["width"] - 0.5) | (far[:, 1] > meta["height"] - 0.5)).tolist()
         for ann, (_, _, w, h) in zip(anns, boxes, strict=True):
             columns["area"].append(ann.get("area", w * h) * scale**2)
             columns["height"].append(h * scale)
@@ -70,7 +74,9 @@ def split_statistics(dataset) -> dict[str, np.ndarray]:
             columns["displacement"].append(float(np.linalg.norm(kp[1, :2] - kp[0, :2])) * scale)
             x, y = ann["position_on_pitch"]
             columns["distance"].append(float(np.linalg.norm(np.array([x, y, 0.0]) - centre)))
-    stats = {k: np.asarray(v, dtype=bool if k in ("cut", "uncovered") else np.float64) for k, v in columns.items()}
+    stats = {
+        k: np.asarray(v, dtype=bool if k in ("cut", "uncovered", "at_edge") else np.float64) for k, v in columns.items()
+    }
     stats["people"] = np.asarray(people, dtype=np.int64)
     stats["camera_height"] = np.asarray(camera_height, dtype=np.float64)
     return stats
@@ -114,6 +120,7 @@ def summarize(stats: Mapping[str, np.ndarray], prefix: str) -> dict[str, float]:
         f"share_{lo:g}_{hi:g}m": share((distance >= lo) & (distance < hi)),
         "share_cut_by_window": share(stats["cut"]),
         "share_in_no_window": share(stats["uncovered"]),
+        "share_cut_by_frame": share(stats["at_edge"]),
         "cameras": float(len(cameras)),
         "camera_height_min_m": pick(cameras, np.min),
         "camera_height_median_m": pick(stats["camera_height"], np.median),

@@ -186,7 +186,7 @@ def _walkable_ground(arena: Arena, width: int, height: int, step: float = 0.5) -
     xy = feet[ok, :2]
     ax, ay = np.abs(xy[:, 0]), np.abs(xy[:, 1])
     on_pitch = (ax <= hw) & (ay <= hl)
-    near = xy[:, 0] < 0
+    near = xy[:, 0] < -hw  # beyond the near touchline, on the camera's side
     return {
         "pitch": xy[on_pitch & (xy[:, 0] >= -hw / 3)],
         "near_third": xy[on_pitch & (xy[:, 0] < -hw / 3)],
@@ -195,6 +195,7 @@ def _walkable_ground(arena: Arena, width: int, height: int, step: float = 0.5) -
         # The technical area and the warm-up strip: between the near touchline and the camera's stand,
         # along the halfway line.
         "near_side": xy[near & (ax > hw + 1.0) & (ax < hw + 6.0) & (ay < 25.0)],
+        # Behind the far touchline and the goal line (the near side has its own people).
         "outside": xy[~on_pitch & ~near & ((ax > hw + 1.0) | (ay > hl + 1.0))],
         "box": xy[on_pitch & (ay > hl - 16.5) & (xy[:, 1] * arena.half_sign < 0) & (ax < 20.0)],
     }
