@@ -58,7 +58,8 @@ from synloc_exp.orchestration.tracking import MlflowTracker
 def waiting_task(cfg, tracker):
     with tracker.child("train_detector", tags={"stage_key": "detector-1234"}) as stage:
         print(json.dumps({"run": tracker.run_id, "stage": stage.run_id}), flush=True)
-        time.sleep(300)
+        for _ in range(3000):  # short sleeps: see SWEEP
+            time.sleep(0.1)
 
 uri, out = sys.argv[1:]
 cfg = OmegaConf.create({"task": {"name": "wait", "fn": "__main__.waiting_task"}, "seed": 0,
@@ -77,7 +78,10 @@ callback = SweepTracking("ablations", uri, "reliability", summary_dir=folder)
 callback.on_multirun_start(OmegaConf.create({"paths": {"root": folder}, "hydra": {"sweep": {"dir": folder}}}))
 pickle.dumps(callback)  # what the submitit and joblib launchers do with it
 print(os.environ[PARENT_ENV], flush=True)
-time.sleep(300)
+# Short sleeps, not one long one: the kernel may deliver the signal to one of MLflow's threads, and Python
+# then raises it in the main thread only at its next bytecode, which one 300 s sleep would not reach.
+for _ in range(3000):
+    time.sleep(0.1)
 """
 
 
