@@ -58,8 +58,7 @@ from synloc_exp.orchestration.tracking import MlflowTracker
 def waiting_task(cfg, tracker):
     with tracker.child("train_detector", tags={"stage_key": "detector-1234"}) as stage:
         print(json.dumps({"run": tracker.run_id, "stage": stage.run_id}), flush=True)
-        for _ in range(3000):  # short sleeps: see SWEEP
-            time.sleep(0.1)
+        time.sleep(300)
 
 uri, out = sys.argv[1:]
 cfg = OmegaConf.create({"task": {"name": "wait", "fn": "__main__.waiting_task"}, "seed": 0,
@@ -69,7 +68,10 @@ run_task(cfg, MlflowTracker.start(uri, "reliability", run_name="A1"))
 
 # A sweep's launching process: the parent run is open while the jobs run.
 SWEEP = """
-import os, pickle, sys, time
+import os, pickle, signal, sys, time
+# Ctrl+C reaches a sweep started from a terminal; a process started in the background by a non-interactive
+# shell (as a CI script may run the suite) inherits SIGINT ignored, and Python then installs no handler.
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from omegaconf import OmegaConf
 from synloc_exp.orchestration.sweep import PARENT_ENV, SweepTracking
 
@@ -78,10 +80,7 @@ callback = SweepTracking("ablations", uri, "reliability", summary_dir=folder)
 callback.on_multirun_start(OmegaConf.create({"paths": {"root": folder}, "hydra": {"sweep": {"dir": folder}}}))
 pickle.dumps(callback)  # what the submitit and joblib launchers do with it
 print(os.environ[PARENT_ENV], flush=True)
-# Short sleeps, not one long one: the kernel may deliver the signal to one of MLflow's threads, and Python
-# then raises it in the main thread only at its next bytecode, which one 300 s sleep would not reach.
-for _ in range(3000):
-    time.sleep(0.1)
+time.sleep(300)
 """
 
 

@@ -58,14 +58,12 @@ def split_statistics(dataset) -> dict[str, np.ndarray]:
         centre = camera_position(meta["camera_matrix"])
         camera_height.append(float(centre[2]))
         boxes = np.array([a["bbox"] for a in anns], dtype=np.float64).reshape(-1, 4)
-        cut, uncovered = _window_cuts(
-            np.concatenate([boxes[:, :2], boxes[:, :2] + boxes[:, 2:]], axis=1), meta["width"], meta["height"]
-        )
+        xyxy = np.concatenate([boxes[:, :2], boxes[:, :2] + boxes[:, 2:]], axis=1)
+        cut, uncovered = _window_cuts(xyxy, meta["width"], meta["height"])
         columns["cut"] += cut.tolist()
         columns["uncovered"] += uncovered.tolist()
-        far = boxes[:, :2] + boxes[:, 2:]
-        edge = (boxes[:, 0] < 0.5) | (boxes[:, 1] < 0.5)
-        columns["at_edge"] += (edge | (far[:, 0] > meta["width"] - 0.5) | (far[:, 1] > meta["height"] - 0.5)).tolist()
+        inner = (xyxy[:, :2] >= 0.5).all(axis=1) & (xyxy[:, 2:] <= [meta["width"] - 0.5, meta["height"] - 0.5]).all(1)
+        columns["at_edge"] += (~inner).tolist()
         for ann, (_, _, w, h) in zip(anns, boxes, strict=True):
             columns["area"].append(ann.get("area", w * h) * scale**2)
             columns["height"].append(h * scale)

@@ -112,12 +112,12 @@ def statistics_figure(stats: dict[str, np.ndarray], title: str):
     for edge, label in ((SMALL_AREA, "S | M"), (LARGE_AREA, "M | L")):
         axes[1].axvline(edge, color="tab:red", linestyle="--")
         axes[1].text(edge, axes[1].get_ylim()[1] * 0.9, label, ha="center", color="tab:red")
-    axes[1].set(xscale="log", title="box area (COCO S/M/L)", xlabel="area (px)", ylabel="boxes")
+    axes[1].set(xscale="log", title="area (COCO S/M/L)", xlabel="area (4K-equivalent px)", ylabel="boxes")
     axes[2].scatter(stats["distance"], stats["displacement"], s=3, alpha=0.4)
     axes[2].set(
         title="pelvis-to-ground displacement",
         xlabel="distance to camera (m)",
-        ylabel="displacement (px)",
+        ylabel="displacement (4K-equivalent px)",
         yscale="log" if len(stats["displacement"]) and stats["displacement"].min() > 0 else "linear",
     )
     fig.suptitle(title)
