@@ -68,10 +68,7 @@ run_task(cfg, MlflowTracker.start(uri, "reliability", run_name="A1"))
 
 # A sweep's launching process: the parent run is open while the jobs run.
 SWEEP = """
-import os, pickle, signal, sys, time
-# Ctrl+C reaches a sweep started from a terminal; a process started in the background by a non-interactive
-# shell (as a CI script may run the suite) inherits SIGINT ignored, and Python then installs no handler.
-signal.signal(signal.SIGINT, signal.default_int_handler)
+import os, pickle, sys, time
 from omegaconf import OmegaConf
 from synloc_exp.orchestration.sweep import PARENT_ENV, SweepTracking
 
@@ -84,9 +81,18 @@ time.sleep(300)
 """
 
 
+# Ctrl+C reaches a process started from a terminal; one started in the background by a non-interactive shell (as
+# a CI script may run the suite) inherits SIGINT ignored, and Python then installs no handler. Every child
+# restores Python's, as a terminal would have it.
+RESTORE_SIGINT = "import signal; signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+
+
 def _python(code: str, *args) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-c", code, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        [sys.executable, "-c", RESTORE_SIGINT + code, *map(str, args)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
 
 

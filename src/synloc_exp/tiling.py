@@ -104,6 +104,13 @@ def _as_boxes(boxes, name: str) -> np.ndarray:
     return arr
 
 
+def full_containment(windows: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(N, M) bool, True where box m (xyxy) lies wholly inside window n (xyxy), edges included."""
+    w = windows[:, None, :]
+    b = boxes[None, :, :]
+    return (b[..., 0] >= w[..., 0]) & (b[..., 1] >= w[..., 1]) & (b[..., 2] <= w[..., 2]) & (b[..., 3] <= w[..., 3])
+
+
 def partial_containment(windows: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """Which boxes intersect a window without lying fully inside it (the paper's B(w)).
 
@@ -119,8 +126,7 @@ def partial_containment(windows: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     w = windows[:, None, :]
     b = boxes[None, :, :]
     intersects = (b[..., 0] < w[..., 2]) & (b[..., 2] > w[..., 0]) & (b[..., 1] < w[..., 3]) & (b[..., 3] > w[..., 1])
-    inside = (b[..., 0] >= w[..., 0]) & (b[..., 1] >= w[..., 1]) & (b[..., 2] <= w[..., 2]) & (b[..., 3] <= w[..., 3])
-    return intersects & ~inside
+    return intersects & ~full_containment(windows, boxes)
 
 
 def expand_windows(

@@ -15,7 +15,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from synloc_exp.geometry import camera_position
-from synloc_exp.tiling import partial_containment, sahi_grid
+from synloc_exp.tiling import full_containment, partial_containment, sahi_grid
 
 # COCO's area ranges: small < 32^2 <= medium < 96^2 <= large.
 SMALL_AREA, LARGE_AREA = 32**2, 96**2
@@ -27,16 +27,10 @@ LARGE_RADIUS = 18.0  # metres: within it a real athlete is COCO-large at 4K (are
 LOW_CAMERA = 12.0  # metres: a camera below it sees near athletes large
 
 
-def _window_cuts(boxes_xyxy: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """(cut by at least one window edge, inside no window whole) of each box, on the frame's SAHI grid."""
-    scale = width / UHD_WIDTH
-    windows = sahi_grid(int(width), int(height), max(1, round(UHD_SLICE * scale)), SLICE_OVERLAP)
-    if not len(boxes_xyxy):
-        return np.zeros(0, bool), np.zeros(0, bool)
-    partial = partial_containment(windows.astype(np.float64), boxes_xyxy)
-    b, w = boxes_xyxy[None], windows[:, None]
-    inside = (b[..., 0] >= w[..., 0]) & (b[..., 1] >= w[..., 1]) & (b[..., 2] <= w[..., 2]) & (b[..., 3] <= w[..., 3])
-    return partial.any(axis=0), ~inside.any(axis=0)
+def _grid(width: int, height: int) -> np.ndarray:
+    """The frame's SAHI grid (the paper's 4K grid scaled to its width), float64 xyxy."""
+    slice_size = max(1, round(UHD_SLICE * width / UHD_WIDTH))
+    return sahi_grid(int(width), int(height), slice_size, SLICE_OVERLAP).astype(np.float64)
 
 
 def split_statistics(dataset) -> dict[str, np.ndarray]:
@@ -47,9 +41,10 @@ def split_statistics(dataset) -> dict[str, np.ndarray]:
     ``at_edge`` (the box touches the frame's edge: a person the frame cuts).
     Per frame: ``people`` and ``camera_height`` (m).
     """
-    columns: dict[str, list] = {k: [] for k in ("area", "height", "width", "displacement", "distance", "cut")}
-    columns.update(uncovered=[], at_edge=[])
+    flags = ("cut", "uncovered", "at_edge")
+    columns: dict[str, list] = {k: [] for k in ("area", "height", "width", "displacement", "distance", *flags)}
     people, camera_height = [], []
+    grids: dict[tuple[int, int], np.ndarray] = {}
     for index in range(len(dataset)):
         meta = dataset.meta(index)
         anns = meta["annotations"]
@@ -59,11 +54,14 @@ def split_statistics(dataset) -> dict[str, np.ndarray]:
         camera_height.append(float(centre[2]))
         boxes = np.array([a["bbox"] for a in anns], dtype=np.float64).reshape(-1, 4)
         xyxy = np.concatenate([boxes[:, :2], boxes[:, :2] + boxes[:, 2:]], axis=1)
-        cut, uncovered = _window_cuts(xyxy, meta["width"], meta["height"])
-        columns["cut"] += cut.tolist()
-        columns["uncovered"] += uncovered.tolist()
-        inner = (xyxy[:, :2] >= 0.5).all(axis=1) & (xyxy[:, 2:] <= [meta["width"] - 0.5, meta["height"] - 0.5]).all(1)
-        columns["at_edge"] += (~inner).tolist()
+        size = (meta["width"], meta["height"])
+        if size not in grids:
+            grids[size] = _grid(*size)
+        windows = grids[size]
+        columns["cut"] += partial_containment(windows, xyxy).any(axis=0).tolist()
+        columns["uncovered"] += (~full_containment(windows, xyxy).any(axis=0)).tolist()
+        frame = np.array([[0.5, 0.5, meta["width"] - 0.5, meta["height"] - 0.5]])
+        columns["at_edge"] += (~full_containment(frame, xyxy)[0]).tolist()
         for ann, (_, _, w, h) in zip(anns, boxes, strict=True):
             columns["area"].append(ann.get("area", w * h) * scale**2)
             columns["height"].append(h * scale)
@@ -72,9 +70,7 @@ def split_statistics(dataset) -> dict[str, np.ndarray]:
             columns["displacement"].append(float(np.linalg.norm(kp[1, :2] - kp[0, :2])) * scale)
             x, y = ann["position_on_pitch"]
             columns["distance"].append(float(np.linalg.norm(np.array([x, y, 0.0]) - centre)))
-    stats = {
-        k: np.asarray(v, dtype=bool if k in ("cut", "uncovered", "at_edge") else np.float64) for k, v in columns.items()
-    }
+    stats = {k: np.asarray(v, dtype=bool if k in flags else np.float64) for k, v in columns.items()}
     stats["people"] = np.asarray(people, dtype=np.int64)
     stats["camera_height"] = np.asarray(camera_height, dtype=np.float64)
     return stats

@@ -241,8 +241,11 @@ def make_arena(seed: int, index: int) -> Arena:
     half_sign = float(rng.choice([-1.0, 1.0]))
     for _ in range(200):
         lens = sample_lens(rng)
-        if index % CAMERA_CYCLE in (1, CAMERA_CYCLE - 1):
-            height = rng.uniform(*(LOW_CAMERA_HEIGHT if index % CAMERA_CYCLE == 1 else HIGH_CAMERA_HEIGHT))
+        slot = index % CAMERA_CYCLE
+        if slot == 1:
+            height = rng.uniform(*LOW_CAMERA_HEIGHT)
+        elif slot == CAMERA_CYCLE - 1:
+            height = rng.uniform(*HIGH_CAMERA_HEIGHT)
         else:
             height = rng.triangular(*CAMERA_HEIGHT)
         back = rng.uniform(*CAMERA_BACK)
