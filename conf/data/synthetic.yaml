@@ -1,6 +1,7 @@
 # The embedded default: a procedural benchmark in the exact SynLoc format, generated on first use into
 # <root>/<width>x<height>-<hash of the generation settings> and reused afterwards (see
-# synloc_exp.data.synthetic.ensure_dataset). Every key but name, root, splits and workers is part of the hash.
+# synloc_exp.data.synthetic.ensure_dataset). Every key but name, root, splits and workers is part of the hash
+# (`release` only where it differs from its defaults).
 # Demo size: 960x540 frames (a 4x downsample of the release's 4K), so far-touchline athletes are ~8-15 px
 # tall and a 3x-downsampled full-frame pass (detector input 320) loses many of them.
 name: synthetic
@@ -34,3 +35,10 @@ jpeg_quality: 90
 noise: [1.0, 3.5]  # sensor noise sigma range (grey levels)
 min_visible_area: 1.0  # output pixels a person must show to be annotated
 workers: 2  # processes; does not change the files
+# The release's published form (all defaults: the project's own layout, and not part of the hash).
+# task=generate_data prints the `data=synloc data.root=<root>` that reads the root as released data.
+release:
+  layout: false  # true: annotations/challenge_public.json without ground truth, organizers/challenge_private.json
+  frames: full  # half: frames at half size beside the unscaled annotation files (the full-HD download)
+  zips: false  # true: also <root>-zips/<split>.zip and annotations.zip, as the SoccerNet downloader delivers them
+  mini: 0  # frames of the `mini` split (annotations/mini.json, mini/): the first frames of train; 0: none

@@ -1,5 +1,7 @@
 # @package task
-# Generate (or reuse) the synthetic benchmark of the `data` settings and log its statistics per split.
+# Generate (or reuse) the synthetic benchmark of the `data` settings and log its statistics per split. With
+# `data.release` (conf/data/synthetic.yaml) it is written as the release publishes it, and the task prints
+# the `data=synloc data.root=<root>` that runs on it as released data.
 name: generate_data
 fn: synloc_exp.tasks.generate_data.run
 splits: ${data.splits}

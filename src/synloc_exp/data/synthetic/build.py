@@ -8,7 +8,8 @@ pelvis is a joint of the figure and ``pelvis_ground`` its vertical projection on
 
 Every frame is a pure function of ``(seed, split, index)`` and the settings, so the output is
 byte-identical whatever the number of worker processes. ``ensure_dataset`` generates the default dataset
-once per settings (under a file lock, a manifest written last) and reuses it afterwards.
+once per settings (under a file lock, a manifest written last) and reuses it afterwards, in the release's
+published form when ``data.release`` asks for it (:mod:`~synloc_exp.data.synthetic.release`).
 """
 
 from __future__ import annotations
@@ -39,6 +40,18 @@ from synloc_exp.data.synthetic.arenas import (
     check_arena_splits,
     make_arena,
     seed_sequence,
+)
+from synloc_exp.data.synthetic.release import (
+    CHALLENGE,
+    MINI,
+    ReleaseSettings,
+    archive_dir,
+    pack_release,
+    private_annotation_path,
+    publish_challenge,
+    release_settings,
+    split_files,
+    write_mini,
 )
 from synloc_exp.data.synthetic.render import (
     CAPSULE_A,
@@ -542,6 +555,9 @@ def _make_frame(task: tuple[int, int]) -> tuple[dict, list[dict]]:
     arena: Arena = state["arenas"][which]
     width, height, settings = state["width"], state["height"], state["settings"]
     image, annotations = render_frame(arena, width, height, rng, settings)
+    if state["frame_size"] != (width, height):
+        # The full-HD download: the same frame rendered at the annotation size, then area-downsampled.
+        image = cv2.resize(image, state["frame_size"], interpolation=cv2.INTER_AREA)
     encoded = encode_jpeg(image, settings.jpeg_quality)
     record = image_record(index, arena, width, height)
     with atomic_write(Path(state["image_dir"]) / record["file_name"], "wb") as handle:
@@ -562,6 +578,8 @@ def generate(
     workers: int = 1,
     overwrite: bool = False,
     progress: bool = True,
+    frames: str = "full",
+    annotation_file: str | os.PathLike | None = None,
     **scene: Any,
 ) -> Path:
     """Write split ``split`` of a synthetic benchmark under ``out_dir``; returns its annotation file.
@@ -569,6 +587,8 @@ def generate(
     ``scene`` holds the :class:`SceneSettings` fields (people, bystanders, cluster_prob, supersample,
     jpeg_quality, noise, min_visible_area). A split whose annotation file exists is finished: generating it
     again raises ``FileExistsError`` unless ``overwrite``. Frames of an unfinished split are redone.
+    ``frames="half"`` writes the frames at half the annotated ``width`` x ``height`` (the full-HD download);
+    ``annotation_file`` puts the annotation file elsewhere than ``annotations/<split>.json``.
     """
     settings = SceneSettings(**{k: tuple(v) if isinstance(v, list) else v for k, v in scene.items()})
     arena_splits = {k: [int(i) for i in v] for k, v in (arena_splits or DEFAULT_ARENA_SPLITS).items()}
@@ -577,8 +597,9 @@ def generate(
         raise ValueError(f"split {split!r} has no arenas: arena_splits has {sorted(arena_splits)}")
     if num_images < 0 or width < 16 or height < 16:
         raise ValueError(f"expected num_images >= 0 and a frame of at least 16x16, got {num_images}, {width}x{height}")
+    frame_size = ReleaseSettings(frames=frames).frame_size(int(width), int(height))
     root = Path(out_dir)
-    ann_file = annotation_path(root, split)
+    ann_file = Path(annotation_file) if annotation_file else annotation_path(root, split)
     if ann_file.exists():
         if not overwrite:
             raise FileExistsError(f"{ann_file}: split {split!r} is already generated; pass overwrite=True to redo it")
@@ -593,6 +614,7 @@ def generate(
         "arenas": [make_arena(seed, i) for i in arena_splits[split]],
         "width": int(width),
         "height": int(height),
+        "frame_size": frame_size,
         "settings": settings,
         "image_dir": str(folder),
     }
@@ -643,8 +665,15 @@ def _plain(cfg: Mapping | DictConfig) -> dict[str, Any]:
 
 
 def generation_settings(data_cfg: Mapping | DictConfig) -> dict[str, Any]:
-    """The keys of a ``data`` node that decide the files (all but name, root, splits, workers)."""
+    """The keys of a ``data`` node that decide the files (all but name, root, splits, workers).
+
+    ``release`` enters only when it differs from the defaults, so the roots made before it existed keep
+    their hash.
+    """
     settings = {k: v for k, v in _plain(data_cfg).items() if k not in NON_GENERATION_KEYS}
+    release = ReleaseSettings.from_config(settings.pop("release", None))
+    if not release.is_default:
+        settings["release"] = release.as_dict()
     settings["generator_version"] = GENERATOR_VERSION
     return settings
 
@@ -686,29 +715,83 @@ def ensure_dataset(
     """The root of the synthetic dataset of ``data_cfg``, generating its missing ``splits`` first.
 
     Concurrent callers serialize on a file lock beside the root. A split is complete when its annotation
-    file exists and the manifest (``synthetic.json``, written after it) lists it; a split killed half way
+    files exist and the manifest (``synthetic.json``, written after them) lists it; a split killed half way
     is detected and regenerated. ``overwrite`` regenerates the requested splits anyway.
+
+    ``data.release`` (see :class:`ReleaseSettings`) writes the release's published form: the challenge
+    without ground truth beside its private file, half-size frames, the ``mini`` split (made with train,
+    or from it when ``mini`` is asked for) and the download's zips in :func:`archive_dir` (redone whenever the
+    finished splits change).
     """
     cfg = _plain(data_cfg)
     root = dataset_root(cfg, data_dir)
+    release = release_settings(cfg)
     wanted = list(splits or cfg.get("splits") or SPLITS)
+    if MINI in wanted and not release.mini:
+        raise ValueError("split 'mini' needs data.release.mini > 0 (the number of train frames it holds)")
+    if release.mini and ("train" in wanted or MINI in wanted):
+        # mini is made from train: train first, mini last.
+        wanted = ["train"] + [s for s in wanted if s not in ("train", MINI)] + [MINI]
+        train_frames = int(cfg.get("num_images", {}).get("train", 0))
+        if release.mini > train_frames:
+            raise ValueError(f"data.release.mini={release.mini}: expected at most data.num_images.train={train_frames}")
     manifest_path = root / MANIFEST
 
-    def done() -> dict[str, Any]:
-        manifest = read_json(manifest_path) if manifest_path.is_file() else {}
-        return {s: v for s, v in manifest.get("splits", {}).items() if annotation_path(root, s).is_file()}
+    def read_manifest() -> dict[str, Any]:
+        return read_json(manifest_path) if manifest_path.is_file() else {}
 
-    if not overwrite and all(s in done() for s in wanted):
+    def done(manifest: dict[str, Any]) -> dict[str, Any]:
+        return {
+            s: v
+            for s, v in manifest.get("splits", {}).items()
+            if all(path.is_file() for path in split_files(root, s, release))
+        }
+
+    def packed(manifest: dict[str, Any]) -> bool:
+        zips = manifest.get("archives")
+        return (
+            zips is not None
+            and zips["splits"] == sorted(done(manifest))
+            and all((archive_dir(root) / name).is_file() for name in zips["files"])
+        )
+
+    def complete(manifest: dict[str, Any]) -> bool:
+        return all(s in done(manifest) for s in wanted) and (not release.zips or packed(manifest))
+
+    if not overwrite and complete(read_manifest()):
         return root
     root.parent.mkdir(parents=True, exist_ok=True)
     with FileLock(str(root) + ".lock"):
-        finished = done()
+        manifest = read_manifest()
+        finished = done(manifest)
         for split in wanted:
             if split in finished and not overwrite:
                 continue
             log.info("generating synthetic split %s into %s", split, root)
-            kwargs = _split_kwargs(cfg, split)
-            generate(root, split, overwrite=True, progress=progress, **kwargs)
-            finished[split] = {"num_images": kwargs["num_images"]}
-            write_json(manifest_path, {"settings": generation_settings(cfg), "splits": finished}, indent=2)
+            if split == MINI:
+                write_mini(root, release.mini)
+                finished[split] = {"num_images": release.mini}
+            else:
+                kwargs = _split_kwargs(cfg, split)
+                private = release.layout and split == CHALLENGE
+                annotation_file = private_annotation_path(root) if private else None
+                generate(
+                    root,
+                    split,
+                    overwrite=True,
+                    progress=progress,
+                    frames=release.frames,
+                    annotation_file=annotation_file,
+                    **kwargs,
+                )
+                if private:
+                    publish_challenge(root)
+                finished[split] = {"num_images": kwargs["num_images"]}
+            manifest = {"settings": generation_settings(cfg), "splits": finished}
+            write_json(manifest_path, manifest, indent=2)
+        if release.zips and (overwrite or not packed(manifest)):
+            log.info("packing %s as the download's archives into %s", root, archive_dir(root))
+            archives = pack_release(root, archive_dir(root), sorted(finished))
+            manifest = {**manifest, "archives": {"splits": sorted(finished), "files": [p.name for p in archives]}}
+            write_json(manifest_path, manifest, indent=2)
     return root
