@@ -11,7 +11,7 @@ DEVKIT ?= /tmp/venv-devkit
 UPSTREAM ?= /tmp/venv-upstream
 
 .DEFAULT_GOAL := help
-.PHONY: help install test test-slow test-upstream test-extras lint format bench ui demo ablations devkit-venv upstream-venv clean distclean
+.PHONY: help install test test-slow test-release test-upstream test-extras lint format bench ui demo ablations devkit-venv upstream-venv clean distclean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  %-12s %s\n", $$1, $$2}'
@@ -28,6 +28,9 @@ test: $(STAMP) ## run the default test suite (installs first if needed)
 
 test-slow: $(STAMP) ## run the slow tests (end-to-end CLI runs, longer trainings)
 	$(PY) -m pytest -m slow
+
+test-release: $(STAMP) ## every ablation arm at smoke scale on release-shaped data, 4K and full-HD frames (CI runs it)
+	$(PY) -m pytest -m release
 
 test-upstream: $(STAMP) ## compare the networks with mmpose's and mmdet's own code (needs make upstream-venv)
 	SYNLOC_UPSTREAM_PYTHON=$(UPSTREAM)/bin/python $(PY) -m pytest -m upstream
@@ -48,7 +51,8 @@ format: $(STAMP) ## apply ruff's fixes and formatting
 bench: $(STAMP) ## print the benchmark figures (ONLY=name runs one file)
 	$(PY) benchmarks/run.py $(ONLY)
 
-ui: $(STAMP) ## open the MLflow UI on the project's tracking database (http://127.0.0.1:5000, PORT=...)
+ui: $(STAMP) ## open the MLflow UI on the project's tracking database (prints the runs table's address; PORT=...)
+	@$(PY) -c "from synloc_exp.orchestration.tracking import ensure_experiment, ui_url; print('runs table:', ui_url('http://127.0.0.1:$(PORT)', ensure_experiment('sqlite:///$(DB)', 'synloc-exp')))"
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(DB) --host 127.0.0.1 --port $(PORT)
 
 demo: $(STAMP) ## one experiment end to end (A1, demo scale)

@@ -236,11 +236,31 @@ def test_write_of_bad_data_creates_no_file(tmp_path, coco):
 
 
 def test_top_level_lists_required(tmp_path, coco):
+    for field, value in (("images", None), ("annotations", None), ("annotations", {"0": 1})):
+        data = coco()
+        if value is None and field == "images":
+            del data[field]
+        else:
+            data[field] = value
+        path = _write(tmp_path / "val.json", data)
+        with pytest.raises(SynLocFormatError, match=rf"val\.json.*'{field}'"):
+            load_annotations(path)
+
+
+def test_file_without_annotations_has_no_ground_truth(tmp_path, coco):
+    # The challenge's public file: the devkit's split_challenge.py deletes the `annotations` key.
     data = coco()
     del data["annotations"]
-    path = _write(tmp_path / "val.json", data)
-    with pytest.raises(SynLocFormatError, match=r"val\.json.*'annotations'"):
-        load_annotations(path)
+    loaded = load_annotations(_write(tmp_path / "challenge_public.json", data))
+    assert loaded["annotations"] == [] and loaded["has_ground_truth"] is False
+    written = write_annotations(tmp_path / "again.json", loaded)
+    assert "annotations" not in json.loads(written.read_text())
+    with_gt = load_annotations(_write(tmp_path / "val.json", coco()))
+    assert with_gt["has_ground_truth"] is True and with_gt["annotations"]
+    # An empty list is a split with ground truth and no people, not a split without ground truth.
+    empty = coco()
+    empty["annotations"] = []
+    assert load_annotations(_write(tmp_path / "empty.json", empty))["has_ground_truth"] is True
 
 
 def test_small_box_overhang_is_tolerated(tmp_path, coco):
@@ -370,7 +390,8 @@ def test_fullhd_scale_halves_pixels_and_keeps_cameras(tmp_path, make_split, coco
         np.testing.assert_allclose(ann["bbox"], np.asarray(ref["bbox"]) / 2)
         assert ann["area"] == pytest.approx(ref["area"] / 4)
         kp, kp_ref = np.reshape(ann["keypoints"], (2, 3)), np.reshape(ref["keypoints"], (2, 3))
-        np.testing.assert_allclose(kp[:, :2], kp_ref[:, :2] / 2)
+        # Keypoints are pixel centres: the 2x2 block of pixels centred at (2u + 0.5) is pixel u of the half.
+        np.testing.assert_allclose(kp[:, :2], (kp_ref[:, :2] + 0.5) / 2 - 0.5)
         np.testing.assert_array_equal(kp[:, 2], kp_ref[:, 2])
         assert ann["keypoints_3d"] == ref["keypoints_3d"]
         assert ann["position_on_pitch"] == ref["position_on_pitch"]

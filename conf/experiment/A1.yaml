@@ -5,6 +5,7 @@ defaults:
   - override /tiling: baat
 task:
   experiment: A1
+  description: "The paper's method: SAHI-crop detector on BAAT windows, position from the pose keypoint."
 detector:
   train_domain: sahi_crops
 tags:

@@ -5,6 +5,7 @@ defaults:
   - override /tiling: baat
 task:
   experiment: A2
+  description: "Whole-frame detector on BAAT windows, position from the pose keypoint."
 detector:
   train_domain: full
 tags:

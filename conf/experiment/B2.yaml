@@ -5,6 +5,7 @@ defaults:
   - override /tiling: sahi
 task:
   experiment: B2
+  description: "Whole-frame detector on the fixed SAHI grid plus the full frame, position from the pose keypoint."
 detector:
   train_domain: full
 tags:

@@ -5,6 +5,7 @@ defaults:
   - override /tiling: full
 task:
   experiment: C
+  description: "Whole-frame detector on the whole frame (letterboxed), position from the pose keypoint."
 detector:
   train_domain: full
 tags:

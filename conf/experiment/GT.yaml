@@ -5,5 +5,6 @@ defaults:
   - override /tiling: gt
 task:
   experiment: GT
+  description: "Upper bound: ground-truth boxes with A1's pose model, position from the pose keypoint."
 tags:
   experiment: GT

@@ -5,6 +5,7 @@ defaults:
   - override /tiling: baat
 task:
   experiment: bbox_bottom
+  description: "Surrogate baseline: A1's detections, position from the box bottom centre (no pose model)."
 detector:
   train_domain: sahi_crops
 pipeline:

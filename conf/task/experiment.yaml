@@ -3,6 +3,8 @@
 name: experiment
 fn: synloc_exp.tasks.experiment.run
 experiment: null
+# The arm in one line: the MLflow run's description (each conf/experiment/ file sets its own).
+description: null
 # Localized and evaluated; the score threshold is chosen on `threshold_split` (best F1 at tau 1) and
 # applied unchanged to the others, as on the evaluation server.
 splits: [val, test, challenge]

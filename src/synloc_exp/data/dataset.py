@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +13,7 @@ import cv2
 import numpy as np
 
 from synloc_exp.data.format import (
+    GROUND_TRUTH_KEY,
     SynLocFormatError,
     annotation_path,
     check_image_file,
@@ -21,13 +23,23 @@ from synloc_exp.data.format import (
 from synloc_exp.io import sha256_file
 
 LAYOUT_HELP = (
-    "expected the released SpiideoSynLoc layout: <root>/annotations/<split>.json and <root>/<split>/NNNNNN.jpg. "
-    "Download it with the SoccerNet package (see the README, 'Real data'), or use data=synthetic"
+    "expected the released SpiideoSynLoc layout: <root>/annotations/<split>.json (the challenge's: "
+    "challenge_public.json) and <root>/<split>/NNNNNN.jpg. Download and extract it with task=prepare_data "
+    "(see the README, 'Real data'), or use data=synthetic"
 )
 
 
+def scale_point(value: float, scale: float) -> float:
+    """A pixel-centre coordinate of one resolution at another ``scale`` times as large: the camera model
+    puts pixel centres at integers (the image centre is ``(w - 1) / 2``), so ``u -> scale (u + 0.5) - 0.5``."""
+    return scale * (value + 0.5) - 0.5
+
+
 def scale_annotation(ann: dict, scale: float) -> dict:
-    """Pixel fields of one (flat) annotation multiplied by ``scale``; world fields unchanged."""
+    """Pixel fields of one (flat) annotation at a resolution ``scale`` times as large; world fields unchanged.
+
+    The box is made of pixel edges (scaled by ``scale``), the keypoints are pixel centres (:func:`scale_point`),
+    so that they ray-cast to the same ground point at either resolution."""
     if scale == 1.0:
         return ann
     out = dict(ann)
@@ -36,8 +48,8 @@ def scale_annotation(ann: dict, scale: float) -> dict:
         out["area"] = float(ann["area"]) * scale * scale
     keypoints = list(ann["keypoints"])
     for i in range(0, len(keypoints), 3):
-        keypoints[i] *= scale
-        keypoints[i + 1] *= scale
+        keypoints[i] = scale_point(keypoints[i], scale)
+        keypoints[i + 1] = scale_point(keypoints[i + 1], scale)
     out["keypoints"] = keypoints
     return out
 
@@ -63,6 +75,8 @@ class SynLocDataset:
     ``scale`` serves the full-HD release (``0.5``): the cameras are the same because pixels are normalized by
     the width; annotation pixels, widths and heights are scaled. ``images_root`` lets the frames live in
     another folder than the annotations (the full-HD images with the 4K annotation files).
+    ``annotation_files`` maps split names to file names (``challenge_public.json``); a file without an
+    ``annotations`` field has no ground truth (``has_ground_truth`` False, every frame without people).
     """
 
     def __init__(
@@ -72,15 +86,19 @@ class SynLocDataset:
         scale: float = 1.0,
         images_root: str | os.PathLike | None = None,
         check_images: bool = False,
+        annotation_files: Mapping[str, str] | None = None,
     ):
         self.root = Path(root)
         self.split = split
         self.scale = float(scale)
         self.images_root = Path(images_root) if images_root else self.root
-        self.ann_file = annotation_path(self.root, split)
+        self.ann_file = annotation_path(self.root, split, annotation_files)
         if not self.ann_file.is_file():
             raise FileNotFoundError(f"{self.ann_file}: annotation file of split {split!r} not found; {LAYOUT_HELP}")
-        self.coco = scale_coco(load_annotations(self.ann_file), self.scale)
+        declared = load_annotations(self.ann_file)
+        self._annotation_size = {im["id"]: (im["width"], im["height"]) for im in declared["images"]}
+        self.coco = scale_coco(declared, self.scale)
+        self.has_ground_truth = bool(self.coco[GROUND_TRUTH_KEY])
         self.image_dir = image_dir(self.images_root, split)
         self.images = sorted(self.coco["images"], key=lambda im: im["id"])
         self._by_image: dict[int, list[dict]] = {im["id"]: [] for im in self.images}
@@ -91,6 +109,15 @@ class SynLocDataset:
 
     def __len__(self) -> int:
         return len(self.images)
+
+    def require_ground_truth(self, purpose: str) -> SynLocDataset:
+        """``self``, or a :class:`SynLocFormatError` naming the file when the split has no ground truth."""
+        if not self.has_ground_truth:
+            raise SynLocFormatError(
+                f"{self.ann_file}: top level: field 'annotations': expected the ground truth to {purpose} "
+                f"split {self.split!r}, got a file without it (a split published without ground truth)"
+            )
+        return self
 
     def image_path(self, index: int) -> Path:
         return self.image_dir / self.images[index]["file_name"]
@@ -132,6 +159,7 @@ class SynLocDataset:
             "file_name": image["file_name"],
             "width": image["width"],
             "height": image["height"],
+            "annotation_size": self._annotation_size[image["id"]],  # (width, height) in the annotation file
             **self.calibration(index),
             "annotations": self.annotations(index),
         }
@@ -143,9 +171,14 @@ class SynLocDataset:
         return {"image": self.read_image(index), **self.meta(index)}
 
 
-def dataset_fingerprint(root: str | os.PathLike, split: str, images_root: str | os.PathLike | None = None) -> str:
+def dataset_fingerprint(
+    root: str | os.PathLike,
+    split: str,
+    images_root: str | os.PathLike | None = None,
+    annotation_files: Mapping[str, str] | None = None,
+) -> str:
     """sha256 of the annotation file's content and the image files' names and sizes (not their pixels)."""
-    digest = hashlib.sha256(sha256_file(annotation_path(root, split)).encode())
+    digest = hashlib.sha256(sha256_file(annotation_path(root, split, annotation_files)).encode())
     folder = image_dir(images_root or root, split)
     if folder.is_dir():
         for entry in sorted(os.scandir(folder), key=lambda e: e.name):
@@ -153,14 +186,25 @@ def dataset_fingerprint(root: str | os.PathLike, split: str, images_root: str | 
     return digest.hexdigest()
 
 
-def check_layout(root: str | os.PathLike, splits, images_root: str | os.PathLike | None = None) -> None:
+def check_layout(
+    root: str | os.PathLike,
+    splits,
+    images_root: str | os.PathLike | None = None,
+    annotation_files: Mapping[str, str] | None = None,
+) -> None:
     """Fail before any work if a split's annotation file or image folder is missing."""
     root = Path(root)
     missing = [
         str(p)
         for split in splits
-        for p in (annotation_path(root, split), image_dir(images_root or root, split))
+        for p in (annotation_path(root, split, annotation_files), image_dir(images_root or root, split))
         if not p.exists()
     ]
     if missing:
-        raise FileNotFoundError(f"data.root={root}: missing {', '.join(missing)}; {LAYOUT_HELP}")
+        present = sorted(p.name for p in (root / "annotations").glob("*.json"))
+        found = (
+            f" (annotations/ holds {', '.join(present)}: data.annotation_files.<split>=<file> names another)"
+            if present
+            else ""
+        )
+        raise FileNotFoundError(f"data.root={root}: missing {', '.join(missing)}{found}; {LAYOUT_HELP}")

@@ -28,6 +28,10 @@ VISIBILITIES = (0, 1, 2)  # COCO: not labelled, labelled but hidden, visible (th
 # The release's cameras are pure [R | t] with det R = -1 (stored as float32: |det R| is 1 to about 1e-7).
 DET_TOLERANCE = 1e-3
 CATEGORIES = [{"id": 1, "name": "person", "keypoints": list(KEYPOINT_NAMES), "skeleton": [[1, 2]]}]
+# The release publishes the challenge split without ground truth under this name (the devkit's
+# split_challenge.py deletes the `annotations` key of challenge_private.json); other splits are <split>.json.
+RELEASE_ANNOTATION_FILES = {"challenge": "challenge_public.json"}
+GROUND_TRUTH_KEY = "has_ground_truth"  # set on load: whether the file carries an `annotations` field
 
 
 class SynLocFormatError(ValueError):
@@ -172,7 +176,9 @@ def _check_annotation(ann: Mapping, images: Mapping[int, Mapping], source: str, 
 
 
 def _check_top_level(data: Any, source: str) -> None:
-    """A dict whose ``images`` and ``annotations`` are lists of dicts: what every later check indexes into."""
+    """A dict whose ``images`` and ``annotations`` are lists of dicts: what every later check indexes into.
+
+    ``annotations`` may be absent (a split published without ground truth), not null or of another type."""
     if not isinstance(data, Mapping):
         article = "an" if type(data).__name__[0] in "aeiou" else "a"
         raise SynLocFormatError(
@@ -180,19 +186,34 @@ def _check_top_level(data: Any, source: str) -> None:
             f"got {article} {type(data).__name__}"
         )
     for field in ("images", "annotations"):
+        if field == "annotations" and field not in data:
+            continue
         if not isinstance(data.get(field), list):
             got = "missing" if field not in data else f"got {_short(data[field])}"
             raise SynLocFormatError(f"{source}: top level: field {field!r}: expected a list, {got}")
-        for index, entry in enumerate(data[field]):
+        for index, entry in enumerate(data.get(field, [])):
             if not isinstance(entry, Mapping):
                 raise SynLocFormatError(f"{source}: {field}[{index}]: expected a dict, got {_short(entry)}")
 
 
+def has_ground_truth(data: Mapping) -> bool:
+    """Whether a (raw or loaded) annotation dict carries ground truth: the file has an ``annotations`` field."""
+    return bool(data.get(GROUND_TRUTH_KEY, "annotations" in data))
+
+
 def normalize_annotations(data: Mapping, source: str = "<annotations>") -> dict:
     """A copy of ``data`` with flat keypoints and ``iscrowd = 0``; raises on a malformed top level or
-    unreadable keypoints."""
+    unreadable keypoints. A file without ``annotations`` (no ground truth) gets an empty list and
+    ``has_ground_truth = False`` (see :func:`has_ground_truth`)."""
     _check_top_level(data, source)
     out = copy.deepcopy(dict(data))
+    out[GROUND_TRUTH_KEY] = has_ground_truth(data)
+    out.setdefault("annotations", [])
+    if not out[GROUND_TRUTH_KEY] and out["annotations"]:
+        raise SynLocFormatError(
+            f"{source}: top level: field 'annotations': expected none in a file without ground truth "
+            f"({GROUND_TRUTH_KEY}: false), got {len(out['annotations'])}"
+        )
     for index, ann in enumerate(out["annotations"]):
         if "keypoints" in ann:
             try:
@@ -331,15 +352,23 @@ def write_annotations(path: str | os.PathLike, data: Mapping, nested: bool = Tru
     normalized = normalize_annotations(data, str(path))
     validate_annotations(normalized, str(path))
     out = copy.deepcopy(normalized)
-    for ann in out["annotations"]:
+    if not out.pop(GROUND_TRUTH_KEY):
+        del out["annotations"]  # the published form of a split without ground truth
+    for ann in out.get("annotations", []):
         ann.pop("iscrowd", None)
         if nested:
             ann["keypoints"] = nest_keypoints(ann["keypoints"])
     return write_json(path, out)
 
 
-def annotation_path(root: str | os.PathLike, split: str) -> Path:
-    return Path(root) / "annotations" / f"{split}.json"
+def annotation_file_name(split: str, files: Mapping[str, str] | None = None) -> str:
+    """The file name of ``split``'s annotations: ``files[split]`` when given, else ``<split>.json``."""
+    return (files or {}).get(split) or f"{split}.json"
+
+
+def annotation_path(root: str | os.PathLike, split: str, files: Mapping[str, str] | None = None) -> Path:
+    """``<root>/annotations/<file>`` of ``split`` (see :func:`annotation_file_name`)."""
+    return Path(root) / "annotations" / annotation_file_name(split, files)
 
 
 def image_dir(root: str | os.PathLike, split: str) -> Path:

@@ -7,8 +7,20 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from synloc_exp.data.dataset import SynLocDataset, check_layout, dataset_fingerprint
-from synloc_exp.data.format import annotation_path, frame_scale, image_dir, load_annotations
+from synloc_exp.data.format import annotation_path, frame_scale, has_ground_truth, image_dir, load_annotations
 from synloc_exp.data.synthetic import ensure_dataset
+from synloc_exp.io import read_json
+
+
+def annotation_files(cfg: DictConfig) -> dict[str, str]:
+    """``data.annotation_files``: split name -> annotation file name (absent: ``<split>.json``)."""
+    files = cfg.data.get("annotation_files")
+    return dict(OmegaConf.to_container(files, resolve=True)) if files else {}
+
+
+def split_annotation_path(cfg: DictConfig, root: Path, split: str) -> Path:
+    """The annotation file ``split`` is read from under ``root``."""
+    return annotation_path(root, split, annotation_files(cfg))
 
 
 def data_root(cfg: DictConfig, splits=None) -> Path:
@@ -24,11 +36,13 @@ def data_root(cfg: DictConfig, splits=None) -> Path:
             )
         )
     root = Path(data.root)
-    check_layout(root, list(splits or data.splits), images_root=data.get("images_root"))
+    check_layout(
+        root, list(splits or data.splits), images_root=data.get("images_root"), annotation_files=annotation_files(cfg)
+    )
     return root
 
 
-def resolve_scale(root: Path, split: str, scale, images_root=None) -> float:
+def resolve_scale(root: Path, split: str, scale, images_root=None, annotation_files=None) -> float:
     """``scale: auto`` -> frame size over declared size, the same for every frame of the split.
 
     The annotation file is validated before any entry is read, and every frame's header is compared with
@@ -36,17 +50,35 @@ def resolve_scale(root: Path, split: str, scale, images_root=None) -> float:
     """
     if scale != "auto":
         return float(scale)
-    ann_file = annotation_path(root, split)
+    ann_file = annotation_path(root, split, annotation_files)
     return frame_scale(load_annotations(ann_file), str(ann_file), image_dir(images_root or root, split))
+
+
+def split_scale(cfg: DictConfig, root: Path, split: str) -> float:
+    """The pixel scale of ``split``'s frames relative to its annotation file under ``cfg.data``
+    (``data.scale``: a number, or ``auto`` for the frame headers)."""
+    data = cfg.data
+    return resolve_scale(root, split, data.get("scale", 1.0), data.get("images_root"), annotation_files(cfg))
 
 
 def open_split(cfg: DictConfig, split: str, root: Path | None = None) -> SynLocDataset:
     root = root or data_root(cfg, [split])
-    images_root = cfg.data.get("images_root")
-    scale = resolve_scale(root, split, cfg.data.get("scale", 1.0), images_root)
-    return SynLocDataset(root, split, scale=scale, images_root=images_root)
+    return SynLocDataset(
+        root,
+        split,
+        scale=split_scale(cfg, root, split),
+        images_root=cfg.data.get("images_root"),
+        annotation_files=annotation_files(cfg),
+    )
 
 
 def split_fingerprint(cfg: DictConfig, split: str, root: Path | None = None) -> str:
     root = root or data_root(cfg, [split])
-    return dataset_fingerprint(root, split, images_root=cfg.data.get("images_root"))
+    return dataset_fingerprint(
+        root, split, images_root=cfg.data.get("images_root"), annotation_files=annotation_files(cfg)
+    )
+
+
+def split_has_ground_truth(cfg: DictConfig, root: Path, split: str) -> bool:
+    """Whether ``split``'s annotation file carries ground truth (an ``annotations`` field)."""
+    return has_ground_truth(read_json(split_annotation_path(cfg, root, split)))

@@ -36,6 +36,7 @@ from synloc_exp.evaluation.protocol import (
     export_submission,
     read_submission,
     submission_results,
+    submission_server,
     val_score_threshold,
 )
 
@@ -65,5 +66,6 @@ __all__ = [
     "plot_geometric_consistency",
     "read_submission",
     "submission_results",
+    "submission_server",
     "val_score_threshold",
 ]

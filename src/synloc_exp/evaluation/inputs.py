@@ -71,14 +71,18 @@ def load_results(results, source: str | None = None) -> Results:
     return Results(list(data), source)
 
 
-def load_gt(gt) -> GroundTruth:
+def load_gt(gt, *, scoring: bool = True) -> GroundTruth:
     """An annotation file (parsed, not copied), a loaded COCO dict or a :class:`GroundTruth` -> :class:`GroundTruth`.
 
     Only the structure is checked here (``images`` and ``annotations`` lists of dicts); the metrics check the
     fields they read, so the cost is that of parsing (``synloc_exp.data.load_annotations`` copies and checks
-    every number of every field, scored or not, and would take several times as long).
+    every number of every field, scored or not, and would take several times as long). A file without an
+    ``annotations`` field (a split published without ground truth) is refused for ``scoring``, naming the
+    server that scores it, and read as having no people otherwise (its images for a submission's ids).
     """
     if isinstance(gt, GroundTruth):
+        if scoring and not gt.data.get("has_ground_truth", True):
+            raise no_ground_truth(gt.source)
         return gt
     if isinstance(gt, str | os.PathLike):
         source = os.fspath(gt)
@@ -91,11 +95,23 @@ def load_gt(gt) -> GroundTruth:
         raise EvaluationInputError(f"ground truth: expected a path or a COCO dict, got {type(gt).__name__}")
     if not isinstance(data, Mapping):
         raise EvaluationInputError(f"{source}: expected a COCO dict, got {type(data).__name__}")
+    if "annotations" not in data or not data.get("has_ground_truth", True):
+        if scoring:
+            raise no_ground_truth(source)
+        data = {**data, "annotations": [], "has_ground_truth": False}
     for field in ("images", "annotations"):
         if not isinstance(data.get(field), list):
             raise EvaluationInputError(f"{source}: top level: field {field!r}: expected a list")
         _entries_are_dicts(data[field], source, field)
     return GroundTruth(data, source)
+
+
+def no_ground_truth(source: str) -> EvaluationInputError:
+    return EvaluationInputError(
+        f"{source}: top level: field 'annotations': expected the ground truth of a scored split, got a file "
+        "without it (a split published without ground truth, such as the challenge's challenge_public.json): "
+        "it is scored only by the evaluation server; export a submission (task.submission=<zip>) and upload it"
+    )
 
 
 def result_where(index: int, item: Mapping) -> str:

@@ -31,6 +31,17 @@ from synloc_exp.io import atomic_path, read_json
 # submission's metadata.json), then the val split's in a metrics.json of the experiment or task=evaluate.
 THRESHOLD_KEYS = ("score_threshold", "val/score_threshold")
 SUBMISSION_FIELDS = ("image_id", "category_id", "score", "position_on_pitch", "keypoints", "bbox")
+# Where each split's submission zip is scored (the devkit's README: Codabench 10128 for the public test split,
+# 10155 for the challenge, whose ground truth is not published).
+SUBMISSION_SERVERS = {
+    "test": "https://www.codabench.org/competitions/10128/",
+    "challenge": "https://www.codabench.org/competitions/10155/",
+}
+
+
+def submission_server(split: str) -> str | None:
+    """The Codabench competition that scores ``split``'s submissions (None for splits it does not score)."""
+    return SUBMISSION_SERVERS.get(split)
 
 
 def val_score_threshold(val_metrics) -> float:
@@ -86,7 +97,7 @@ def submission_results(predictions, *, position_from_keypoint_index: int | None 
                 f"{source}: {result_where(k, item)}: field 'image_id': expected an integer image id"
             )
     if gt is not None:
-        gt_data, gt_source = load_gt(gt)
+        gt_data, gt_source = load_gt(gt, scoring=False)
         check_image_ids(items, images_by_id(gt_data), source, gt_source)
     numeric_column(items, "score", None, source, "a finite number", result_where)
     if position_from_keypoint_index is None:

@@ -12,7 +12,7 @@ import logging
 import time
 from collections import defaultdict
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
@@ -63,6 +63,23 @@ class TilingSettings:
                 "tiling.merge_method=nms tiling.merge_metric=iou",
                 self.score_threshold,
             )
+
+    def at_scale(self, scale: float) -> TilingSettings:
+        """The settings for frames at ``scale`` times the annotation files' pixels (the config speaks in the
+        latter): the grid's slice and BAAT's step scaled, ratios and scores unchanged.
+
+        Raises ``ValueError`` when the slice does not land on a whole number of frame pixels: the grid would
+        not be the configured one (e.g. 1280 at 4K is 640 on full-HD frames; 1280 at scale 0.3 is no grid)."""
+        if scale == 1.0:
+            return self
+        size = self.slice_size * scale
+        if abs(size - round(size)) > 1e-6 or round(size) < 1:
+            raise ValueError(
+                f"tiling.slice_size={self.slice_size} (annotation pixels) at frame scale {scale:g} is "
+                f"{size:g} frame pixels: expected a whole number (set grid.slice_size so that slice_size x scale "
+                "is one)"
+            )
+        return replace(self, slice_size=round(size), delta=self.delta * scale)
 
 
 @dataclass
@@ -144,8 +161,8 @@ class Localizer:
     """Runs one tiling strategy with a detector, the pose model on every box, and ray casting.
 
     ``detector`` is an ``RTMDet`` (None for ``gt``); ``pose`` the pose network (None for the
-    ``bbox_bottom`` position, which needs no keypoints); ``pose_decode`` and ``pose_decode_beta`` how its
-    keypoints are read from the logits (``pose.inference`` in the config).
+    ``bbox_bottom`` position, which needs no keypoints); ``pose_decode``, ``pose_decode_beta`` and
+    ``pose_flip_mode`` how its keypoints are read from the logits (``pose.inference`` in the config).
     """
 
     def __init__(
@@ -160,6 +177,7 @@ class Localizer:
         pose_batch_size: int = 64,
         pose_decode: str = "argmax",
         pose_decode_beta: float = 10.0,
+        pose_flip_mode: str = "exact",
         position: str = "keypoint",
         score_mode: str = "detection",
         frames_per_batch: int = 4,
@@ -181,6 +199,7 @@ class Localizer:
         self.pose_batch_size = pose_batch_size
         self.pose_decode = pose_decode
         self.pose_decode_beta = pose_decode_beta
+        self.pose_flip_mode = pose_flip_mode
         self.position = position
         self.score_mode = score_mode
         self.frames_per_batch = frames_per_batch
@@ -203,8 +222,7 @@ class Localizer:
             device=self.device,
         )
 
-    def _windows(self, frame: dict, coarse: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
-        t = self.tiling
+    def _windows(self, t: TilingSettings, frame: dict, coarse: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
         width, height = frame["width"], frame["height"]
         if t.strategy == "sahi":
             return sahi_grid(width, height, t.slice_size, t.overlap)
@@ -226,9 +244,11 @@ class Localizer:
         _, first = np.unique(windows, axis=0, return_index=True)
         return windows[np.sort(first)]
 
-    def detect_frames(self, frames: list[dict]) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Per frame ``(boxes (N, 4) xyxy frame pixels, scores (N,))``, merged across windows, best first."""
-        t = self.tiling
+    def detect_frames(self, frames: list[dict], scale: float = 1.0) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per frame ``(boxes (N, 4) xyxy frame pixels, scores (N,))``, merged across windows, best first.
+
+        ``scale``: of the frames relative to the annotation files' pixels, in which the tiling is configured."""
+        t = self.tiling.at_scale(scale)
         if t.strategy == "gt":
             return [gt_boxes(frame) for frame in frames]
         if self.detector is None:
@@ -240,7 +260,7 @@ class Localizer:
             self.stats.window_area += sum(im.shape[0] * im.shape[1] for im in images)
             return [self._cap(b.astype(np.float64), s.astype(np.float64)) for b, s in found]
         coarse = self._detect(images, t.coarse_score) if t.strategy == "baat" else [None] * len(frames)
-        windows = [self._windows(frame, c) for frame, c in zip(frames, coarse, strict=True)]
+        windows = [self._windows(t, frame, c) for frame, c in zip(frames, coarse, strict=True)]
         crops = [im[y1:y2, x1:x2] for im, ws in zip(images, windows, strict=True) for x1, y1, x2, y2 in ws]
         found = self._detect(crops, t.score_threshold)
         if t.full_frame_pass and t.strategy == "sahi":
@@ -275,7 +295,8 @@ class Localizer:
 
     # -- keypoints and positions -------------------------------------------------------------------
     def keypoints(self, frames: list[dict], boxes: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Per frame ``(keypoints (N, 2, 2) frame pixels, confidences (N, 2))``."""
+        """Per frame ``(keypoints (N, 2, 2) frame pixels, confidences (N, 2))``; a confidence is a probability
+        in [0, 1] (:meth:`~synloc_exp.models.simcc.SimCCCodec.probability`; 1 for ``bbox_bottom``)."""
         if self.position == "bbox_bottom":
             out = []
             for b in boxes:
@@ -294,8 +315,9 @@ class Localizer:
             batch_size=self.pose_batch_size,
             decode=self.pose_decode,
             decode_beta=self.pose_decode_beta,
+            flip_mode=self.pose_flip_mode,
         )
-        return [(f["keypoints"], f["scores"]) for f in found]
+        return [(f["keypoints"], f["probabilities"]) for f in found]
 
     def frame_results(
         self, frame: dict, boxes: np.ndarray, scores: np.ndarray, keypoints: np.ndarray, confidences: np.ndarray
@@ -305,6 +327,8 @@ class Localizer:
         )
         self.stats.dropped_rays += int((~valid).sum())
         if self.score_mode == "detection_x_keypoint":
+            # Both factors are probabilities, so the product stays in [0, 1] and boxes of equal keypoint
+            # confidence keep their order (a raw SimCC logit can be negative and reverse it).
             scores = scores * confidences[:, GROUND]
         results = []
         for i in np.flatnonzero(valid):
@@ -337,7 +361,10 @@ class Localizer:
         return now
 
     def run_detection(self, dataset, indices: Sequence[int] | None = None) -> list[dict]:
-        """Boxes of every (or the given) frame: ``[{image_id, boxes (N, 4) xyxy, scores (N,)}]``."""
+        """Boxes of every (or the given) frame: ``[{image_id, boxes (N, 4) xyxy frame pixels, scores (N,)}]``,
+        with the tiling laid at the dataset's pixel scale (``dataset.scale``, 1 when it has none)."""
+        scale = float(getattr(dataset, "scale", 1.0))
+        self.tiling.at_scale(scale)  # a grid the frames cannot hold fails before the first frame
         out: list[dict] = []
         clock = time.perf_counter()
         with torch.inference_mode():
@@ -345,7 +372,7 @@ class Localizer:
                 self._loader(dataset, indices), desc=f"detect ({self.tiling.strategy})", disable=not self.progress
             ):
                 clock = self._timed("detect_decode", clock)
-                for frame, (boxes, scores) in zip(frames, self.detect_frames(frames), strict=True):
+                for frame, (boxes, scores) in zip(frames, self.detect_frames(frames, scale), strict=True):
                     out.append({"image_id": int(frame["image_id"]), "boxes": boxes.tolist(), "scores": scores.tolist()})
                     self.stats.detections += len(boxes)
                 self.stats.frames += len(frames)
@@ -353,7 +380,10 @@ class Localizer:
         return out
 
     def run_localization(self, dataset, detections: Sequence[dict], indices: Sequence[int] | None = None) -> list[dict]:
-        """Keypoints, ray casting and results for the boxes of :meth:`run_detection`."""
+        """Keypoints, ray casting and results for the boxes of :meth:`run_detection`; the results' pixels
+        (boxes, keypoints) are the annotation files' (frame pixels / ``dataset.scale``), as the evaluation
+        and the server read them."""
+        scale = float(getattr(dataset, "scale", 1.0))
         by_image = {d["image_id"]: d for d in detections}
         results: list[dict] = []
         clock = time.perf_counter()
@@ -368,10 +398,31 @@ class Localizer:
                 keypoints = self.keypoints(frames, boxes)
                 clock = self._timed("pose", clock)
                 for frame, b, s, (kps, conf) in zip(frames, boxes, scores, keypoints, strict=True):
-                    results.extend(self.frame_results(frame, b, s, np.asarray(kps), np.asarray(conf)))
+                    frame, b, kps = self.annotation_pixels(frame, b, np.asarray(kps), scale)
+                    results.extend(self.frame_results(frame, b, s, kps, np.asarray(conf)))
                 self.stats.localized_frames += len(frames)
                 clock = self._timed("raycast", clock)
         return results
+
+    def annotation_pixels(
+        self, frame: dict, boxes: np.ndarray, keypoints: np.ndarray, scale: float
+    ) -> tuple[dict, np.ndarray, np.ndarray]:
+        """A frame's boxes (N, 4) and keypoints (N, 2, 2) from frame pixels to the annotation files' (frames at
+        ``scale`` of those), with the frame's size in the annotation file, so that positions are ray-cast as
+        the evaluator casts the results' keypoints.
+
+        Boxes are edges (scaled by 1 / scale); keypoints are pixel centres, as the camera model reads them
+        (``(u + 0.5) / scale - 0.5``). The box-bottom position is taken from the rescaled box, as the devkit's
+        surrogate takes it."""
+        if scale == 1.0:
+            return frame, boxes, keypoints
+        width, height = frame["annotation_size"]
+        boxes = boxes / scale
+        if self.position == "bbox_bottom":
+            keypoints = self.keypoints([], [boxes])[0][0]
+        else:
+            keypoints = (keypoints + 0.5) / scale - 0.5
+        return {**frame, "width": width, "height": height}, boxes, keypoints
 
     def run(self, dataset, indices: Sequence[int] | None = None) -> list[dict]:
         """Localize every (or the given) frame of ``dataset``; returns the results list."""

@@ -18,8 +18,13 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from synloc_exp.data.format import annotation_path
-from synloc_exp.data.sources import data_root, open_split, split_fingerprint
+from synloc_exp.data.sources import (
+    data_root,
+    open_split,
+    split_annotation_path,
+    split_fingerprint,
+    split_has_ground_truth,
+)
 from synloc_exp.evaluation import Evaluation, evaluate
 from synloc_exp.io import atomic_path, read_json, write_json
 from synloc_exp.orchestration.models import build_localizer, train_model
@@ -30,11 +35,29 @@ from synloc_exp.orchestration.specs import (
     needs_detector,
     needs_pose,
     required_splits,
+    training_splits,
 )
 from synloc_exp.orchestration.stages import StageCache, StageResult, is_global_zero
+from synloc_exp.orchestration.tracking import DESCRIPTION_TAG
+from synloc_exp.orchestration.validation import ConfigError
 from synloc_exp.reporting.experiment_report import log_experiment
 
 log = logging.getLogger(__name__)
+
+
+def split_datasets(cfg: DictConfig, root: Path, fingerprints: Mapping[str, str]) -> list[dict[str, str]]:
+    """The splits of ``fingerprints`` as a run's MLflow dataset inputs (the runs table's Dataset column):
+    ``<data.name>/<split>``, the fingerprint as in the ``data_fingerprint.<split>`` tags, the annotation file,
+    the split as context."""
+    return [
+        {
+            "name": f"{cfg.data.name}/{split}",
+            "digest": fingerprint[:16],
+            "source": str(split_annotation_path(cfg, root, split)),
+            "context": split,
+        }
+        for split, fingerprint in fingerprints.items()
+    ]
 
 
 def model_stage(cfg: DictConfig, model: str, cache: StageCache, tracker, fingerprints) -> StageResult:
@@ -44,6 +67,8 @@ def model_stage(cfg: DictConfig, model: str, cache: StageCache, tracker, fingerp
 
     def build(folder: Path):
         with tracker.child(name, tags={"stage": name, "stage_key": folder.name}) as child:
+            splits = training_splits(cfg[model])
+            child.log_datasets(split_datasets(cfg, data_root(cfg, splits), {s: fingerprints[s] for s in splits}))
             checkpoint = Path(train_model(cfg, model, folder, child))
             if not is_global_zero():
                 return {}, {}  # this rank took part in the training; rank 0 keeps its result
@@ -89,12 +114,13 @@ def localize_stage(
 
 
 def evaluate_experiment(cfg: DictConfig, root: Path, predictions: Mapping[str, Path]) -> Evaluation:
-    """Every split's metrics at the threshold chosen on ``task.threshold_split`` (best F1 at tau 1): LocSim at
-    tau 1 and 5, the box-bottom surrogate's, box AP where a detector ran, the geometric consistency on
-    ``task.consistency_splits`` where the pose model placed the athletes."""
+    """Every given split's metrics at the threshold chosen on ``task.threshold_split`` (best F1 at tau 1):
+    LocSim at tau 1 and 5, the box-bottom surrogate's, box AP where a detector ran, the geometric consistency
+    on ``task.consistency_splits`` where the pose model placed the athletes. ``predictions`` holds the splits
+    with ground truth only; their pixels are the annotation files' (see ``Localizer.run_localization``)."""
     task = cfg.task
     return evaluate(
-        {split: annotation_path(root, split) for split in predictions},
+        {split: split_annotation_path(cfg, root, split) for split in predictions},
         predictions,
         threshold_split=task.threshold_split,
         taus=(1.0, 5.0),
@@ -116,12 +142,38 @@ def copy_predictions(stages: Mapping[str, StageResult], out_dir: Path) -> dict[s
     return copies
 
 
+def unscored_splits(cfg: DictConfig, root: Path) -> list[str]:
+    """The experiment's splits published without ground truth (the challenge): localized and exported as
+    submissions, never scored. Fails before any work when a split that must be scored has none: the
+    threshold split, or one a model trains or validates on."""
+    exp = cfg.task
+    unscored = [split for split in exp.splits if not split_has_ground_truth(cfg, root, split)]
+    # The training split's own file is checked by the training (reading it here would parse it twice).
+    must = {exp.threshold_split: "task.threshold_split"}
+    for model, needed in (("detector", needs_detector(cfg)), ("pose", needs_pose(cfg))):
+        if needed:
+            must.update({split: f"{model}.data (trains or validates on it)" for split in training_splits(cfg[model])})
+    problems = [
+        f"{key}: split {split!r} has no ground truth ({split_annotation_path(cfg, root, split)} has no "
+        "'annotations' field); expected a split with ground truth"
+        for split, key in must.items()
+        if split in unscored
+    ]
+    if problems:
+        raise ConfigError(problems)
+    return unscored
+
+
 def run_experiment(cfg: DictConfig, tracker) -> dict[str, float]:
     """``+experiment=NAME``: the whole experiment; returns its metrics (also logged by the runner)."""
     exp = cfg.task
     cache = StageCache(Path(cfg.paths.cache_dir) / "stages", force=cfg.get("force"))
     root = data_root(cfg, required_splits(cfg))
+    unscored = unscored_splits(cfg, root)
     fingerprints = {split: split_fingerprint(cfg, split, root) for split in required_splits(cfg)}
+    tracker.log_datasets(split_datasets(cfg, root, fingerprints))
+    if exp.get("description"):
+        tracker.set_tags({DESCRIPTION_TAG: exp.description})
     tracker.set_tags(
         {
             "experiment": exp.experiment,
@@ -140,7 +192,7 @@ def run_experiment(cfg: DictConfig, tracker) -> dict[str, float]:
         throughput.update({f"{split}/localize_{k}": v for k, v in localized[split].metrics.items()})
     out_dir = Path(cfg.paths.output_dir)
     predictions = copy_predictions(localized, out_dir)
-    evaluation = evaluate_experiment(cfg, root, predictions)
+    evaluation = evaluate_experiment(cfg, root, {s: p for s, p in predictions.items() if s not in unscored})
     write_json(out_dir / "metrics.json", evaluation.metrics, indent=1)
     evaluation.metrics.update(throughput)
     stages = [
@@ -159,5 +211,5 @@ def run_experiment(cfg: DictConfig, tracker) -> dict[str, float]:
     tracker.set_tags(
         {f"stage.{s.name}.run_id": read_json(s["run"])["run_id"] for s in cache.results if "run" in s.outputs}
     )
-    log_experiment(cfg, tracker, root, predictions, evaluation, stages, out_dir)
+    log_experiment(cfg, tracker, root, predictions, evaluation, stages, out_dir, unscored)
     return evaluation.metrics | {"threshold": evaluation.threshold}

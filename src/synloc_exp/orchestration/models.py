@@ -20,7 +20,7 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from synloc_exp.data.sources import data_root, resolve_scale
+from synloc_exp.data.sources import annotation_files, data_root, split_scale
 from synloc_exp.inference.detector import load_detector
 from synloc_exp.inference.localizer import Localizer, TilingSettings
 from synloc_exp.inference.pose import load_pose_net
@@ -70,10 +70,15 @@ def build_datamodule(
     first split. ``test_split``: the split ``trainer.test`` reads; ``domain`` (detector): SAHI crops or whole
     frames instead of ``detector.train_domain``."""
     data = model_cfg(cfg, model).data
-    images_root = cfg.data.get("images_root")
     scale_split = test_split or data.train_split or data.val_split
-    scale = resolve_scale(Path(root), scale_split, cfg.data.get("scale", 1.0), images_root)
-    common = {"cache_dir": str(cfg.paths.cache_dir), "scale": scale, "images_root": images_root, "_convert_": "all"}
+    scale = split_scale(cfg, Path(root), scale_split)
+    common = {
+        "cache_dir": str(cfg.paths.cache_dir),
+        "scale": scale,
+        "images_root": cfg.data.get("images_root"),
+        "annotation_files": annotation_files(cfg),
+        "_convert_": "all",
+    }
     if test_split is not None:
         common["test_split"] = test_split
     if model == "pose":
@@ -82,7 +87,8 @@ def build_datamodule(
         data,
         data_root=str(root),
         train_domain=domain or data.train_domain,
-        slice_size=int(cfg.grid.slice_size),
+        # The grid is configured in annotation pixels; the crops are cut from the frames at their scale.
+        slice_size=grid_tiling(cfg).at_scale(scale).slice_size,
         overlap=float(cfg.grid.overlap),
         **common,
     )
@@ -139,6 +145,11 @@ def leave_process_group() -> None:
         torch.distributed.destroy_process_group()
 
 
+def grid_tiling(cfg: DictConfig) -> TilingSettings:
+    """The SAHI grid of ``cfg.grid`` as tiling settings (annotation pixels)."""
+    return TilingSettings(strategy="sahi", slice_size=int(cfg.grid.slice_size), overlap=float(cfg.grid.overlap))
+
+
 def build_localizer(cfg: DictConfig, detector_checkpoint: Path | None = None, pose_checkpoint: Path | None = None):
     """The :class:`~synloc_exp.inference.localizer.Localizer` of ``cfg.tiling`` / ``cfg.pipeline`` over the
     given checkpoints (either may be None where the strategy or the position needs no model)."""
@@ -154,6 +165,7 @@ def build_localizer(cfg: DictConfig, detector_checkpoint: Path | None = None, po
         pose_batch_size=p.pose_batch_size,
         pose_decode=cfg.pose.inference.decode,
         pose_decode_beta=cfg.pose.inference.decode_beta,
+        pose_flip_mode=cfg.pose.inference.flip_mode,
         position=p.position,
         score_mode=p.score_mode,
         frames_per_batch=p.frames_per_batch,

@@ -35,8 +35,10 @@ NOT_RESULT = {
 # the pixel scale the frames are read at.
 DATA_READING = ("scale",)
 # Bumped when a stage's outputs change meaning (or its code computes another result from the same config), so
-# every cached stage of that name is rebuilt. 2: BatchNorm as mmpose / mmdet build it, and the RTMDet network.
-STAGE_FORMAT = {"train_detector": 2, "train_pose": 2, "detect": 1, "localize": 1}
+# every cached stage of that name is rebuilt. 2: BatchNorm as mmpose / mmdet build it, and the RTMDet network;
+# localize 2: predictions in the annotation files' pixels (they were the frames'); train_detector 3: an anchor
+# claimed by two boxes stays a positive of the one it overlaps most (the assigner's ultralytics rule).
+STAGE_FORMAT = {"train_detector": 3, "train_pose": 2, "detect": 1, "localize": 2}
 
 
 def plain(node) -> Any:
@@ -103,7 +105,9 @@ def task_reads_no_data(cfg: DictConfig) -> bool:
     task = cfg.task
     if "data" not in cfg:  # a config built by hand (a notebook, a test) that names no data
         return True
-    return task.name in ("convert_scenes", "fetch_weights") or (task.name == "evaluate" and task.get("gt") is not None)
+    return task.name in ("convert_scenes", "fetch_weights", "prepare_data") or (
+        task.name == "evaluate" and task.get("gt") is not None
+    )
 
 
 def _data(cfg: DictConfig) -> dict:

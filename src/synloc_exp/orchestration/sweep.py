@@ -126,7 +126,8 @@ class SweepTracking(Callback):
             "experiments": ", ".join(metrics),
             "failed jobs": "; ".join(self.failed) or "none",
         }
-        text = render(metrics, stages, header)
+        submissions = {name: out.get("submissions", {}) for name, out in outputs.items()}
+        text = render(metrics, stages, header, submissions)
         path = sweep_dir / "summary.md"
         with atomic_write(path) as handle:
             handle.write(text)

@@ -12,6 +12,11 @@ ends FINISHED, FAILED on an error, or KILLED on Ctrl+C or SIGTERM; one whose pro
 
 Under DDP every rank runs the task (Lightning re-launches the script per rank); only global rank 0 records it:
 on the other ranks :meth:`MlflowTracker.start` and :meth:`MlflowTracker.attach` give a :class:`NullTracker`.
+
+For the UI, the project's experiments are model-training experiments (``mlflow.experimentKind``), and a run
+records the splits it reads as dataset inputs (the runs table's Dataset column). MLflow 3.18's UI picks its
+view from a per-browser GenAI / Model training switch rather than from that tag: :func:`ui_url` is the
+address that opens the runs table.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import socket
 import subprocess
 import time
 import traceback
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +46,11 @@ PID_TAG = "synloc.pid"
 HOST_TAG = "synloc.host"
 START_TAG = "synloc.process_start"
 PREVIOUS_TAG = "synloc.previous_run_id"
+# MLflow's experiment kind, set from its UI's kind selector (values: custom_model_development, genai_development, ...).
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+MODEL_TRAINING = "custom_model_development"
+DATASET_CONTEXT_TAG = "mlflow.data.context"
+DESCRIPTION_TAG = "mlflow.note.content"  # the run's description in the UI
 
 _prepared_stores: set[str] = set()
 
@@ -175,18 +185,51 @@ def _create_run(client, experiment_id: str, run_name: str | None, tags: Mapping[
 
 
 def ensure_experiment(tracking_uri: str, name: str) -> str:
-    """Create the database (see :func:`prepare_tracking_store`) and the experiment; return its id."""
+    """Create the database (see :func:`prepare_tracking_store`) and the experiment; return its id.
+
+    The experiment is marked a model-training one (:data:`EXPERIMENT_KIND_TAG`), also when it exists without
+    a kind (made by an older version); a kind someone set is left as it is.
+    """
     client = _client(tracking_uri)
     experiment = client.get_experiment_by_name(name)
-    if experiment is not None:
-        return experiment.experiment_id
-    try:
-        return client.create_experiment(name, artifact_location=_local_artifact_root(tracking_uri))
-    except Exception:  # another process created it between the two calls
-        experiment = client.get_experiment_by_name(name)
-        if experiment is None:
-            raise
-        return experiment.experiment_id
+    if experiment is None:
+        try:
+            return client.create_experiment(
+                name, artifact_location=_local_artifact_root(tracking_uri), tags={EXPERIMENT_KIND_TAG: MODEL_TRAINING}
+            )
+        except Exception:  # another process created it between the two calls
+            experiment = client.get_experiment_by_name(name)
+            if experiment is None:
+                raise
+    if EXPERIMENT_KIND_TAG not in experiment.tags:
+        client.set_experiment_tag(experiment.experiment_id, EXPERIMENT_KIND_TAG, MODEL_TRAINING)
+    return experiment.experiment_id
+
+
+def ui_url(server: str, experiment_id: str, run_id: str | None = None) -> str:
+    """The page of an experiment's runs table (or of one run) in the MLflow UI at ``server``
+    (``http://127.0.0.1:5000``), in the Model training view. Opened without it, MLflow 3.18 shows every
+    experiment in its GenAI view (traces, prompts) until the browser's switch is flipped, whatever its kind."""
+    page = f"experiments/{experiment_id}/runs" + (f"/{run_id}" if run_id else "")
+    return f"{server.rstrip('/')}/#/{page}?workflowType=machine_learning"
+
+
+def dataset_inputs(datasets: Sequence[Mapping[str, str]]) -> list:
+    """MLflow dataset inputs for ``datasets``: mappings with ``name``, ``digest`` (the data's fingerprint, at
+    most 36 characters), ``source`` (a local path) and ``context`` (the split: train, val, test, ...).
+
+    Metadata only (``MetaDataset``): no rows are read or stored.
+    """
+    from mlflow.data.meta_dataset import MetaDataset
+    from mlflow.data.sources import LocalArtifactDatasetSource
+    from mlflow.entities import Dataset, DatasetInput, InputTag
+
+    inputs = []
+    for entry in datasets:
+        source = LocalArtifactDatasetSource(str(entry["source"]))
+        dataset = MetaDataset(source, name=entry["name"], digest=entry["digest"])
+        inputs.append(DatasetInput(Dataset(**dataset.to_dict()), [InputTag(DATASET_CONTEXT_TAG, entry["context"])]))
+    return inputs
 
 
 class NullTracker:
@@ -198,6 +241,7 @@ class NullTracker:
         self.metrics: dict[str, float] = {}
         self.params: dict[str, Any] = {}
         self.tags: dict[str, str] = {}
+        self.datasets: list[dict[str, str]] = []
         self.artifacts: list[str] = []
 
     def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
@@ -208,6 +252,9 @@ class NullTracker:
 
     def set_tags(self, tags: Mapping[str, Any]) -> None:
         self.tags.update({k: str(v) for k, v in tags.items()})
+
+    def log_datasets(self, datasets: Sequence[Mapping[str, str]]) -> None:
+        self.datasets.extend(dict(entry) for entry in datasets)
 
     def log_artifact(self, local_path: str | os.PathLike, artifact_path: str | None = None) -> None:
         self.artifacts.append(str(Path(artifact_path or "") / Path(local_path).name))
@@ -307,6 +354,10 @@ class MlflowTracker:
         entries = [RunTag(k, str(v)) for k, v in tags.items()]
         for i in range(0, len(entries), BATCH):
             self.client.log_batch(self.run_id, tags=entries[i : i + BATCH])
+
+    def log_datasets(self, datasets: Sequence[Mapping[str, str]]) -> None:
+        """Record the splits the run reads as its dataset inputs (see :func:`dataset_inputs`)."""
+        self.client.log_inputs(self.run_id, datasets=dataset_inputs(datasets))
 
     def log_artifact(self, local_path: str | os.PathLike, artifact_path: str | None = None) -> None:
         self.client.log_artifact(self.run_id, str(local_path), artifact_path)

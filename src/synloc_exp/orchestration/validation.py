@@ -18,7 +18,9 @@ extra is not installed, with its install command.
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -30,12 +32,14 @@ from omegaconf.errors import MissingMandatoryValue
 
 from synloc_exp.inference.localizer import POSITIONS, SCORE_MODES, STRATEGIES, TilingSettings
 from synloc_exp.models.rtmpose import STAGE_OF_STRIDE
-from synloc_exp.models.simcc import DECODE_MODES
+from synloc_exp.models.simcc import DECODE_MODES, FLIP_MODES
 from synloc_exp.models.yolo26 import YOLO26, missing_extra_message, ultralytics_available
 from synloc_exp.orchestration.specs import needs_detector, needs_pose
 from synloc_exp.orchestration.weights import INIT_KEY, missing_message
 from synloc_exp.tiling import MERGE_METHODS, MERGE_METRICS
 from synloc_exp.training.detector.data import DOMAINS
+
+log = logging.getLogger(__name__)
 
 # Every value ``Trainer(precision=...)`` accepts (ints, strings and the legacy aliases), from Lightning itself.
 PRECISIONS = tuple(value for literal in get_args(_PRECISION_INPUT) for value in get_args(literal))
@@ -137,6 +141,13 @@ PROBABILITY = number(0, 1)
 RATIO = number(0, 1, high_open=True)
 POSITIVE_INT = integer(1)
 DEVICE = Check("a torch device ('cpu', 'cuda', 'cuda:1', ...)", _torch_device)
+ANNOTATION_FILES = Check(
+    "a map of split names to file names under annotations/ (e.g. {challenge: challenge_public.json})",
+    lambda v: (
+        isinstance(v, dict)
+        and all(isinstance(f, str) and f.endswith(".json") and Path(f).name == f for f in v.values())
+    ),
+)
 
 # Dotted key -> what its value must be. Where code reads the key, the allowed values are that code's.
 RULES: dict[str, Check] = {
@@ -184,6 +195,7 @@ RULES: dict[str, Check] = {
     "pose.net.feature_stride": one_of(sorted(STAGE_OF_STRIDE)),
     "pose.inference.decode": one_of(DECODE_MODES),
     "pose.inference.decode_beta": number(0, low_open=True),
+    "pose.inference.flip_mode": one_of(FLIP_MODES),
     "pose.data.batch_size": POSITIVE_INT,
     "pose.trainer.max_epochs": POSITIVE_INT,
     # Lightning and the data.
@@ -191,6 +203,11 @@ RULES: dict[str, Check] = {
     "data.scale": one_of(["auto"]) | number(0, low_open=True),
     "data.width": POSITIVE_INT,
     "data.height": POSITIVE_INT,
+    "data.annotation_files": ANNOTATION_FILES,
+    "data.release.layout": BOOL,
+    "data.release.zips": BOOL,
+    "data.release.frames": one_of(["full", "half"]),
+    "data.release.mini": integer(0),
 }
 
 # Nodes passed whole as keyword arguments: any other key would fail in the constructor, at run time.
@@ -299,10 +316,77 @@ def extras_problems(cfg: DictConfig) -> list[str]:
     return problems
 
 
-def validate_config(cfg: DictConfig) -> None:
-    """Raise :class:`ConfigError` naming every bad key, its value and what it allows, and every missing starting
-    weights file; None when all is well."""
+def protocol_problems(cfg: DictConfig) -> list[str]:
+    """An experiment whose threshold split is not among the splits it localizes."""
+    if _task_name(cfg) != "experiment":
+        return []
+    task = cfg.task
+    if task.threshold_split in task.splits:
+        return []
+    return [
+        f"config key 'task.threshold_split': expected one of task.splits {list(task.splits)}, "
+        f"got {task.threshold_split!r}"
+    ]
+
+
+_PARENT_KEY = re.compile(r"^\$\{\.\.([\w.]+)\}$")
+
+
+def command_line_overrides() -> list[str] | None:
+    """The overrides of the running Hydra app (``HydraConfig.get().overrides.task``); None outside one."""
+    from hydra.core.hydra_config import HydraConfig
+
+    return list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else None
+
+
+def _winner(cfg: DictConfig, model: str, key: str) -> str:
+    """The key that decides ``<model>.trainer.<key>``: itself, or the model-node key it interpolates."""
+    raw = OmegaConf.to_container(cfg[model].trainer, resolve=False).get(key)
+    match = _PARENT_KEY.match(raw) if isinstance(raw, str) else None
+    return f"{model}.{match.group(1)}" if match else f"{model}.trainer.{key}"
+
+
+def override_problems(cfg: DictConfig, overrides: Sequence[str]) -> list[str]:
+    """A ``trainer.<key>`` override that the ``trainer`` node of the models the task trains replaces (their
+    recipes set epochs, clipping ... per stage, :func:`~synloc_exp.training.trainer.trainer_config`): an error
+    when it reaches no model, a warning naming the winning keys when it reaches only some."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    models = trained_models(cfg)
+    problems = []
+    for override in OverridesParser.create().parse_overrides(list(overrides)):
+        key = override.key_or_group
+        if override.is_delete() or override.package is not None or not key.startswith("trainer."):
+            continue
+        leaf = key.removeprefix("trainer.")
+        winners = [
+            _winner(cfg, model, leaf)
+            for model in models
+            if isinstance(cfg[model].get("trainer"), DictConfig) and leaf in cfg[model].trainer
+        ]
+        if not winners:
+            continue
+        text = override.input_line or key
+        if len(winners) == len(models):
+            problems.append(
+                f"override '{text}' has no effect: {' and '.join(winners)} replace it for every model this task "
+                f"trains; set {' and '.join(winners)} instead"
+            )
+        else:
+            log.warning("override '%s' does not reach %s, which sets its own value", text, " and ".join(winners))
+    return problems
+
+
+def validate_config(cfg: DictConfig, overrides: Sequence[str] | None = None) -> None:
+    """Raise :class:`ConfigError` naming every bad key, its value and what it allows, every missing starting
+    weights file, and every override another config node replaces (``overrides``: the command line's by
+    default); None when all is well."""
     problems = config_problems(cfg)
+    overrides = command_line_overrides() if overrides is None else overrides
+    with contextlib.suppress(Exception):
+        problems += override_problems(cfg, overrides or [])
+    with contextlib.suppress(Exception):
+        problems += protocol_problems(cfg)
     # A value this check reads that cannot be resolved (the tiling, the pipeline, a path) is a line above already.
     with contextlib.suppress(Exception):
         problems += weights_problems(cfg)

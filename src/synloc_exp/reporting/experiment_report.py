@@ -3,16 +3,21 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 from omegaconf import DictConfig
 
 from synloc_exp.data.dataset import SynLocDataset
-from synloc_exp.data.format import annotation_path
-from synloc_exp.data.sources import open_split
-from synloc_exp.evaluation import Evaluation, export_submission, match_locsim, plot_geometric_consistency
+from synloc_exp.data.sources import open_split, split_annotation_path
+from synloc_exp.evaluation import (
+    Evaluation,
+    export_submission,
+    match_locsim,
+    plot_geometric_consistency,
+    submission_server,
+)
 from synloc_exp.io import read_json, write_json
 from synloc_exp.reporting.figures import keypoint_figure, pr_curve_figure, strategy_comparison
 
@@ -49,20 +54,36 @@ def log_experiment(
     evaluation: Evaluation,
     stages: list[dict],
     out_dir: Path,
+    unscored: Sequence[str] = (),
 ) -> None:
-    """Artifacts of one experiment, plus ``result.json`` in the job folder for the sweep summary."""
+    """Artifacts of one experiment, plus ``result.json`` in the job folder for the sweep summary.
+
+    Submission zips are written for ``task.submit_splits`` and for every split without ground truth
+    (``unscored``: localized, never scored; the log and the summary name the server that scores it)."""
     task = cfg.task
     threshold = evaluation.threshold
     for path in predictions.values():
         tracker.log_artifact(path, "predictions")
     submissions = {}
-    for split in task.submit_splits:
+    for split in dict.fromkeys([*task.submit_splits, *unscored]):
         if split in predictions:
-            submissions[split] = export_submission(
+            path = export_submission(
                 read_json(predictions[split]), out_dir / f"submission_{split}.zip", score_threshold=threshold
             )
-            tracker.log_artifact(submissions[split], "submission")
-    curves = {split: pr_curve(annotation_path(root, split), read_json(path)) for split, path in predictions.items()}
+            tracker.log_artifact(path, "submission")
+            submissions[split] = {"zip": str(path), "server": submission_server(split), "scored": split not in unscored}
+            if split in unscored:
+                log.info(
+                    "%s has no ground truth: not scored; submit %s to %s",
+                    split,
+                    path,
+                    submission_server(split) or "the benchmark's evaluation server",
+                )
+    curves = {
+        split: pr_curve(split_annotation_path(cfg, root, split), read_json(path))
+        for split, path in predictions.items()
+        if split not in unscored
+    }
     tracker.log_figure(pr_curve_figure(curves, threshold), "pr_curve.png")
     for split, consistency in evaluation.consistency.items():
         tracker.log_figure(plot_geometric_consistency(consistency), f"geometric_consistency_{split}.png")
@@ -85,6 +106,7 @@ def log_experiment(
             "overrides": job_overrides(),
             "metrics": evaluation.metrics,
             "threshold": threshold,
+            "unscored": list(unscored),
             "stages": stages,
             "outputs": {
                 "root": str(root),
@@ -93,6 +115,7 @@ def log_experiment(
                 "threshold": threshold,
                 "data": {"name": cfg.data.name},
                 "frames": task.qualitative_frames,
+                "submissions": submissions,
             },
         },
         indent=1,

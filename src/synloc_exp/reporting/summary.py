@@ -73,8 +73,13 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
-def table1(results: Mapping[str, Mapping[str, float]], experiment: str = "A1") -> str:
-    """Set | method | AP@.50:.95 | LocSim t=1 | LocSim t=5 (LocSim x 100 as in the paper)."""
+def table1(
+    results: Mapping[str, Mapping[str, float]],
+    experiment: str = "A1",
+    submissions: Mapping[str, Mapping[str, Mapping]] | None = None,
+) -> str:
+    """Set | method | AP@.50:.95 | LocSim t=1 | LocSim t=5 (LocSim x 100 as in the paper). A split this run
+    could not score (no ground truth) names its submission instead of numbers."""
     rows = []
     for split in ("test", "challenge"):
         for (paper_split, method), values in PAPER_TABLE1.items():
@@ -89,6 +94,13 @@ def table1(results: Mapping[str, Mapping[str, float]], experiment: str = "A1") -
                     ]
                 )
         metrics = results.get(experiment, {})
+        if f"{split}/map_locsim" not in metrics and split in (submissions or {}).get(experiment, {}):
+            # A split without ground truth: scored by the server only, so its cells say where to submit.
+            server = submissions[experiment][split].get("server") or "the evaluation server"
+            rows.append(
+                [split, f"{experiment} (this run)", "not scored here", "no ground truth", f"submit to {server}"]
+            )
+            continue
         rows.append(
             [
                 split,
@@ -99,6 +111,22 @@ def table1(results: Mapping[str, Mapping[str, float]], experiment: str = "A1") -
             ]
         )
     return _table(["set", "method", "AP@.50:.95", "LocSim t=1", "LocSim t=5"], rows)
+
+
+def submissions_table(submissions: Mapping[str, Mapping[str, Mapping]]) -> str:
+    """Per experiment and split: the submission zip, whether this run scored the split, where to submit it."""
+    rows = [
+        [
+            name,
+            split,
+            entry["zip"],
+            "yes" if entry.get("scored") else "no (no ground truth)",
+            entry.get("server") or "--",
+        ]
+        for name, splits in submissions.items()
+        for split, entry in splits.items()
+    ]
+    return _table(["experiment", "split", "submission zip", "scored here", "submit to"], rows)
 
 
 def table2(results: Mapping[str, Mapping[str, float]], split: str = "test") -> str:
@@ -200,14 +228,20 @@ def stage_table(stages: list[Mapping]) -> str:
     return _table(["experiment", "stage", "key", "status", "wall (s)", "peak RSS (MB)"], rows)
 
 
-def render(results: Mapping[str, Mapping[str, float]], stages: list[Mapping], header: Mapping[str, str]) -> str:
-    """The whole summary as markdown; the paper's layouts when the sweep holds the ablation's arms."""
+def render(
+    results: Mapping[str, Mapping[str, float]],
+    stages: list[Mapping],
+    header: Mapping[str, str],
+    submissions: Mapping[str, Mapping[str, Mapping]] | None = None,
+) -> str:
+    """The whole summary as markdown; the paper's layouts when the sweep holds the ablation's arms.
+    ``submissions``: per experiment, ``{split: {zip, server, scored}}`` (the experiments' result files)."""
     meta = "\n".join(f"- {k}: {v}" for k, v in header.items())
     parts = ["# Sweep summary", meta]
     if set(TABLE2_ORDER) & set(results):
         parts += [
             "## Table 1: main result (LocSim x 100)",
-            table1(results),
+            table1(results, submissions=submissions),
             "## Table 2: detection ablation (test split; S/M/L by 4K-equivalent area)",
             table2(results),
             "## Detection upper bound (Table 4) and the bbox surrogate",
@@ -217,5 +251,14 @@ def render(results: Mapping[str, Mapping[str, float]], stages: list[Mapping], he
     if any(f"test/{key}" in m for m in results.values() for key in PAPER_GEOMETRY):
         parts += ["## Geometric consistency (Table 3)", geometry_table(results)]
     parts += ["## Tiling and throughput (test)", tiling_table(results)]
+    if submissions and any(submissions.values()):
+        unscored = sorted({s for splits in submissions.values() for s, e in splits.items() if not e.get("scored")})
+        note = (
+            f"Splits without ground truth ({', '.join(unscored)}) are localized and exported, never scored here: "
+            "upload a zip to the server named beside it."
+            if unscored
+            else "Every split was scored here; the zips are what the server would score."
+        )
+        parts += ["## Submissions (Codabench)", note, submissions_table(submissions)]
     parts += ["## Stages: wall time and peak memory", stage_table(stages)]
     return "\n\n".join(parts) + "\n"

@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 import os
 import shutil
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -130,11 +130,12 @@ def build_window_cache(
     jpeg_quality: int = 95,
     scale: float = 1.0,
     images_root: str | os.PathLike | None = None,
+    annotation_files: Mapping[str, str] | None = None,
 ) -> Path:
     """Cut (or reuse) the cache of one split; returns its folder (``index.json`` + ``images/``).
 
-    ``scale`` and ``images_root`` are ``SynLocDataset``'s (frames at another resolution or in another folder
-    than the annotations, e.g. the full-HD release).
+    ``scale``, ``images_root`` and ``annotation_files`` are ``SynLocDataset``'s (frames at another resolution
+    or in another folder than the annotations, e.g. the full-HD release). ``slice_size`` is in frame pixels.
 
     The folder is ``<cache_dir>/detector/<split>-<domain>-<hash of cache_key>``. Building happens under a
     file lock in a temporary sibling folder renamed into place at the end, so concurrent runs build it once
@@ -144,7 +145,7 @@ def build_window_cache(
     if domain not in DOMAINS:
         raise ValueError(f"detector train_domain must be one of {DOMAINS}, got {domain!r}")
     key = cache_key(
-        dataset_fingerprint(data_root, split, images_root=images_root),
+        dataset_fingerprint(data_root, split, images_root=images_root, annotation_files=annotation_files),
         domain,
         input_size,
         slice_size,
@@ -161,7 +162,9 @@ def build_window_cache(
     with FileLock(str(folder) + ".lock"):
         if (folder / INDEX_FILE).is_file():
             return folder
-        dataset = SynLocDataset(data_root, split, scale=scale, images_root=images_root)
+        dataset = SynLocDataset(
+            data_root, split, scale=scale, images_root=images_root, annotation_files=annotation_files
+        ).require_ground_truth("train or evaluate the detector on")
         tmp = folder.with_name(folder.name + f".tmp{os.getpid()}")
         shutil.rmtree(tmp, ignore_errors=True)
         (tmp / "images").mkdir(parents=True)
@@ -455,13 +458,15 @@ class DetectorDataModule(L.LightningDataModule):
         cache_dir: where the crop/frame caches live (``paths.cache_dir``).
         train_domain: "full" or "sahi_crops".
         input_size: detector input side (multiple of 32).
-        slice_size, overlap: the SAHI grid (``grid.slice_size``, ``grid.overlap``); used by ``sahi_crops``.
+        slice_size, overlap: the SAHI grid in frame pixels (``grid.slice_size`` times the frames' scale,
+            ``grid.overlap``); used by ``sahi_crops``.
         train_split, val_split, test_split: split names.
         batch_size, val_batch_size, num_workers: loader settings.
         min_visible_fraction, min_size: the visible-fraction rule (module docstring).
         jpeg_quality: cache encoding quality.
         flip_prob, scale_range, hsv_gains, mosaic_prob: training augmentations (``WindowDataset``).
-        scale, images_root: ``SynLocDataset``'s, for frames at another resolution or in another folder.
+        scale, images_root, annotation_files: ``SynLocDataset``'s, for frames at another resolution or in
+            another folder, or annotation files of other names.
         seed: of the training order and augmentations (:mod:`synloc_exp.training.sampling`); None: the run's
             seed (``PL_GLOBAL_SEED``).
     """
@@ -489,6 +494,7 @@ class DetectorDataModule(L.LightningDataModule):
         mosaic_prob: float = 0.0,
         scale: float = 1.0,
         images_root: str | os.PathLike | None = None,
+        annotation_files: Mapping[str, str] | None = None,
         seed: int | None = None,
     ) -> None:
         super().__init__()
@@ -511,6 +517,7 @@ class DetectorDataModule(L.LightningDataModule):
         self.jpeg_quality = int(jpeg_quality)
         self.scale = float(scale)
         self.images_root = images_root
+        self.annotation_files = dict(annotation_files or {})
         self.seed = seed
         self.augment = {
             "flip_prob": flip_prob,
@@ -535,6 +542,7 @@ class DetectorDataModule(L.LightningDataModule):
             jpeg_quality=self.jpeg_quality,
             scale=self.scale,
             images_root=self.images_root,
+            annotation_files=self.annotation_files,
         )
 
     def prepare_data(self) -> None:

@@ -15,7 +15,7 @@ import logging
 import os
 import shutil
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -395,7 +395,7 @@ class PoseDataModule(L.LightningDataModule):
         root: the dataset root (``annotations/<split>.json``, ``<split>/NNNNNN.jpg``).
         cache_dir: where ``pose_crops/`` caches live.
         train_split, val_split, test_split: split names (``None`` skips one).
-        scale, images_root: as :class:`~synloc_exp.data.SynLocDataset` (the full-HD variant).
+        scale, images_root, annotation_files: as :class:`~synloc_exp.data.SynLocDataset` (the full-HD variant).
         input_size, padding, margin, density, jpeg_quality: :class:`CropSettings`.
         augment: keyword arguments of :class:`AugmentSettings` (``None``: no training augmentation).
         batch_size, val_batch_size, num_workers: loader settings.
@@ -412,6 +412,7 @@ class PoseDataModule(L.LightningDataModule):
         test_split: str | None = "test",
         scale: float = 1.0,
         images_root: str | os.PathLike | None = None,
+        annotation_files: Mapping[str, str] | None = None,
         input_size: Sequence[int] = (96, 128),
         padding: float = 1.25,
         margin: float = 1.6,
@@ -429,6 +430,7 @@ class PoseDataModule(L.LightningDataModule):
         self.splits = {"train": train_split, "val": val_split, "test": test_split}
         self.scale = float(scale)
         self.images_root = images_root
+        self.annotation_files = dict(annotation_files or {})
         self.settings = CropSettings(tuple(input_size), padding, margin, density, jpeg_quality)
         self.augment = None if augment is None else _augment_settings(augment)
         self.batch_size = batch_size
@@ -443,8 +445,11 @@ class PoseDataModule(L.LightningDataModule):
             split = self.splits.get(stage)
             if split is None:
                 raise ValueError(f"PoseDataModule: no split configured for stage {stage!r}")
-            dataset = SynLocDataset(self.root, split, scale=self.scale, images_root=self.images_root)
-            fingerprint = dataset_fingerprint(self.root, split, images_root=self.images_root)
+            files = self.annotation_files
+            dataset = SynLocDataset(
+                self.root, split, scale=self.scale, images_root=self.images_root, annotation_files=files
+            ).require_ground_truth(f"train or evaluate the pose model ({stage}) on")
+            fingerprint = dataset_fingerprint(self.root, split, images_root=self.images_root, annotation_files=files)
             self.caches[stage] = build_crop_cache(dataset, self.cache_dir, fingerprint, self.settings)
         return self.caches[stage]
 
