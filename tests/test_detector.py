@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from synloc_exp.boxes import fit_scale, letterbox, postprocess
+from synloc_exp.boxes import fit_scale, letterbox
 from synloc_exp.inference.detector import detect
 from synloc_exp.models.cspnext import CSPNeXt
+from synloc_exp.models.detection import postprocess
 from synloc_exp.models.rtmdet import (
     MMDET_KEY_MAP,
     PRESETS,

@@ -1,4 +1,5 @@
-"""RTMPose pieces: shapes per preset, the GAU on two tokens, SimCC round trip, flip test, loss, converter."""
+"""RTMPose pieces: shapes per preset, the GAU on two tokens, SimCC round trip, flip test (exact values), loss,
+converter."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ from synloc_exp.models.convert_mmpose import (
 from synloc_exp.models.cspnext import PRESETS
 from synloc_exp.models.rtmcc import RTMCCBlock, RTMCCHead, ScaleNorm
 from synloc_exp.models.rtmpose import RTMPose
-from synloc_exp.models.simcc import KLDiscretLoss, SimCCCodec, flip_average, simcc_sigma
+from synloc_exp.models.simcc import KLDiscretLoss, SimCCCodec, flip_average, flip_back_x, simcc_sigma
 
 
 @pytest.mark.parametrize("size", sorted(PRESETS))
@@ -203,19 +204,58 @@ def test_kl_loss_ignores_zero_weight_keypoints():
     torch.testing.assert_close(loss(pred, target, weight), loss(changed, target, weight))
 
 
-def test_flip_test_is_mirror_symmetric():
-    torch.manual_seed(0)
-    net = RTMPose(input_size=(64, 96)).eval()
-    image = torch.rand(1, 3, 96, 64) * 255
+def _peaked(bins: int, centre, sigma: float = 2.0) -> torch.Tensor:
+    """(N, 1, bins) logits, a quadratic (Gaussian log-density) peaking at each ``centre`` bin."""
+    b = torch.arange(bins, dtype=torch.float64)
+    return (-((b - torch.as_tensor(centre, dtype=torch.float64)[:, None]) ** 2) / (2 * sigma**2))[:, None]
 
-    def averaged(img):
-        with torch.no_grad():
-            return flip_average(net(img), net(img.flip(-1)), [0, 1])
 
-    ax, ay = averaged(image)
-    bx, by = averaged(image.flip(-1))
-    torch.testing.assert_close(bx, ax.flip(-1))
-    torch.testing.assert_close(by, ay)
+@pytest.mark.parametrize("split", [2.0, 1.5, 1.0])
+def test_flip_back_x_reads_the_mirror_at_the_mirrored_pixel(split):
+    """A keypoint at crop pixel x is at W - 1 - x in the mirrored crop (bin split * (W - 1 - x)); mapped back
+    it must peak at bin split * x, by argmax and by the mean, edge pixels included."""
+    width = 8
+    bins = int(width * split)
+    x = torch.tensor([0.0, 0.5, 2.0, 3.5, 6.0, 7.0])
+    mirrored = _peaked(bins, split * (width - 1 - x))
+    back = flip_back_x(mirrored, split, "exact")
+    whole = split * x == (split * x).round()  # keypoints on a bin: the argmax is that bin, no tie
+    if split == int(split):  # whole shifts: the mirror's distribution itself, moved
+        assert back.argmax(-1)[whole, 0].tolist() == (split * x[whole]).tolist()
+    codec = SimCCCodec((width, 4), simcc_split_ratio=split, decode="expectation", decode_beta=10.0)
+    unmirrored = codec._expected_bin(_peaked(bins, split * x))
+    # The last split - 1 bins are beyond the mirror; between bins (split 1.5) the logits are interpolated
+    # linearly, which moves the mean by under 0.01 bins.
+    interior = x <= width - 2
+    atol = 1e-4 if split == int(split) else 1e-2
+    np.testing.assert_allclose(codec._expected_bin(back)[interior, 0], unmirrored[interior, 0], atol=atol)
+
+
+def test_mmpose_flip_mode_is_one_bin_to_the_right():
+    """mmpose reverses the bins: bin Wb - 1 - b, which at split 2 is half an input pixel right of the keypoint."""
+    width, split = 8, 2.0
+    x = torch.tensor([1.0, 2.5, 4.0])
+    mirrored = _peaked(int(width * split), split * (width - 1 - x))
+    back = flip_back_x(mirrored, split, "mmpose")
+    assert back.argmax(-1)[:, 0].tolist() == (split * x + split - 1).tolist()
+    torch.testing.assert_close(back, mirrored.flip(-1))
+    with pytest.raises(ValueError, match="flip_back_x"):
+        flip_back_x(mirrored, split, "reversed")
+
+
+@pytest.mark.parametrize("decode", ["argmax", "expectation"])
+def test_exact_flip_average_decodes_the_keypoint_where_mmpose_is_off(decode):
+    width, height, split = 16, 8, 2.0
+    x, y = torch.tensor([3.0, 7.5, 10.25]), torch.tensor([2.0, 4.5, 5.0])
+    logits = (_peaked(int(width * split), split * x), _peaked(int(height * split), split * y))
+    mirrored = (_peaked(int(width * split), split * (width - 1 - x)), logits[1])
+    codec = SimCCCodec((width, height), simcc_split_ratio=split, decode=decode)
+    exact, _ = codec.decode(*flip_average(logits, mirrored, [0], split, "exact"))
+    mmpose, _ = codec.decode(*flip_average(logits, mirrored, [0], split, "mmpose"))
+    unflipped, _ = codec.decode(*logits)
+    torch.testing.assert_close(exact, unflipped)
+    if decode == "expectation":  # the average of two branches, one of them half a pixel right
+        torch.testing.assert_close(mmpose[..., 0] - exact[..., 0], torch.full((3, 1), 0.25), atol=1e-4, rtol=0)
 
 
 def test_flip_average_swaps_channels_by_flip_indices():

@@ -14,13 +14,11 @@ from hypothesis import strategies as st
 from synloc_exp.tiling import (
     baat_windows,
     expand_windows,
-    letterbox_params,
     merge_detections,
     pairwise_overlap,
     partial_containment,
     sahi_grid,
     shift_boxes,
-    unletterbox_boxes,
 )
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "sahi"
@@ -416,19 +414,3 @@ def test_shift_boxes_per_window_and_shared():
     windows = np.array([[100, 200, 420, 520], [10, 20, 330, 340]])
     np.testing.assert_array_equal(shift_boxes(boxes, windows), [[101, 202, 103, 204], [15, 26, 17, 28]])
     np.testing.assert_array_equal(shift_boxes(boxes, (10, 20)), boxes + [10, 20, 10, 20])
-
-
-@pytest.mark.parametrize("center", [True, False])
-def test_letterbox_round_trip(center):
-    windows = np.array([[0, 0, 320, 320], [100, 50, 560, 330], [0, 0, 960, 540]])
-    widths, heights = windows[:, 2] - windows[:, 0], windows[:, 3] - windows[:, 1]
-    scale, pad = letterbox_params(widths, heights, 320, center=center)
-    assert np.all(np.round(widths * scale) <= 320) and np.all(np.round(heights * scale) <= 320)
-    assert np.all(np.isclose(widths * scale, 320) | np.isclose(heights * scale, 320))
-    in_window = np.array([[10, 20, 30, 60], [5, 5, 400, 270], [480, 270, 960, 540]], dtype=float)
-    in_input = in_window * scale[:, None] + np.concatenate([pad, pad], axis=1)
-    np.testing.assert_allclose(unletterbox_boxes(in_input, scale, pad), in_window)
-    if center:
-        np.testing.assert_array_equal(pad[1], [0, (320 - round(280 * 320 / 460)) // 2])
-    frame = shift_boxes(unletterbox_boxes(in_input, scale, pad), windows)
-    np.testing.assert_allclose(frame, in_window + np.concatenate([windows[:, :2], windows[:, :2]], axis=1))

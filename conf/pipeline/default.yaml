@@ -1,7 +1,7 @@
 # The localizer around the tiling: where positions come from, how boxes are scored, batching.
 # keypoint: ray-cast the pose model's pelvis_ground; bbox_bottom: the box bottom centre (no pose model).
 position: keypoint
-# detection: the detector's score; detection_x_keypoint: times the ground keypoint's confidence.
+# detection: the detector's score; detection_x_keypoint: times the ground keypoint's probability (its best SimCC bin's).
 score_mode: detection
 frames_per_batch: 4
 num_workers: 1

@@ -13,6 +13,9 @@ monitor_mode: min
 inference:                 # how keypoints are read from the SimCC logits, at validation and in the pipeline
   decode: argmax           # RTMPose's best bin; `expectation`: the mean bin under softmax(decode_beta * logits)
   decode_beta: ${..module.loss_beta}
+  # In the pipeline (validation keeps mmpose's flip): the mirrored crop's x logits mapped back exactly; `mmpose`:
+  # the bins reversed, as mmpose's flip test, which decodes half an input pixel to the right at split 2.
+  flip_mode: exact
 
 net:
   _target_: synloc_exp.models.rtmpose.RTMPose

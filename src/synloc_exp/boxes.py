@@ -1,5 +1,5 @@
-"""Box and crop transforms on arrays: box formats, the detector's letterbox and its output decoding, and the
-top-down crop affines of the pose model.
+"""Box and crop transforms on arrays: box formats, the detector's letterbox and the top-down crop affines of
+the pose model (the detector's output decoding, torch code, is :mod:`synloc_exp.models.detection`).
 
 Letterboxing is resize-to-fit then pad at the bottom and right (the image stays at the top-left corner), so
 mapping a box back to the image is a division by the per-axis resize factors and never needs an offset.
@@ -18,14 +18,21 @@ from collections.abc import Sequence
 
 import cv2
 import numpy as np
-import torch
-from torchvision.ops import batched_nms
 
 
 def xywh_to_xyxy(boxes: np.ndarray) -> np.ndarray:
     """(N, 4) [x, y, w, h] -> (N, 4) [x1, y1, x2, y2]."""
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     return np.concatenate([boxes[:, :2], boxes[:, :2] + boxes[:, 2:]], axis=1)
+
+
+def xyxy_to_xywh(boxes: np.ndarray) -> np.ndarray:
+    """(N, 4) [x1, y1, x2, y2] -> (N, 4) [x, y, w, h], in the input's float dtype (float64 for any other): a
+    float32 detector box gets the width float32 arithmetic gives it."""
+    boxes = np.asarray(boxes).reshape(-1, 4)
+    if not np.issubdtype(boxes.dtype, np.floating):
+        boxes = boxes.astype(np.float64)
+    return np.concatenate([boxes[:, :2], boxes[:, 2:] - boxes[:, :2]], axis=1)
 
 
 PAD_VALUE = 114
@@ -56,35 +63,6 @@ def letterbox(image: np.ndarray, size: int) -> tuple[np.ndarray, tuple[float, fl
     canvas = np.full((size, size, 3), PAD_VALUE, dtype=np.uint8)
     canvas[: resized.shape[0], : resized.shape[1]] = resized
     return canvas, scale
-
-
-def postprocess(
-    cls_logits: torch.Tensor,
-    boxes: torch.Tensor,
-    score_threshold: float = 0.001,
-    iou_threshold: float = 0.65,
-    max_detections: int = 300,
-    pre_nms_topk: int = 1000,
-) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
-    """Dense predictions -> per image (boxes (N, 4) xyxy, scores (N,), labels (N,)), N <= max_detections.
-
-    cls_logits (B, A, C), boxes (B, A, 4) in network-input pixels. Each anchor keeps its best class; the
-    ``pre_nms_topk`` best anchors above ``score_threshold`` go through class-wise NMS. Boxes without area (a
-    regression that is not kept positive, RTMDet-tiny/s, can invert them) are dropped, as mmdet's
-    ``min_bbox_size=0`` does.
-    """
-    scores_all, labels_all = cls_logits.float().sigmoid().max(-1)
-    out = []
-    for scores, labels, image_boxes in zip(scores_all, labels_all, boxes.float(), strict=True):
-        width, height = (image_boxes[:, 2:] - image_boxes[:, :2]).unbind(-1)
-        keep = (scores > score_threshold) & (width > 0) & (height > 0)
-        scores, labels, image_boxes = scores[keep], labels[keep], image_boxes[keep]
-        if scores.numel() > pre_nms_topk:
-            top = scores.topk(pre_nms_topk).indices
-            scores, labels, image_boxes = scores[top], labels[top], image_boxes[top]
-        keep = batched_nms(image_boxes, scores, labels, iou_threshold)[:max_detections]
-        out.append((image_boxes[keep], scores[keep], labels[keep]))
-    return out
 
 
 def box_to_center_scale(boxes_xywh: np.ndarray, aspect: float, padding: float = 1.25) -> tuple[np.ndarray, ...]:

@@ -11,8 +11,8 @@ a window ``[x1, y1, x2, y2]`` covers columns ``x1 .. x2 - 1`` and rows ``y1 .. y
   only, which can move an edge inwards; here every update is united with the current window, so a window
   never shrinks.
 - :func:`merge_detections` is SAHI's GREEDYNMM / NMS postprocessing with the IOS or IOU metric.
-- :func:`letterbox_params`, :func:`unletterbox_boxes` and :func:`shift_boxes` map detector outputs from the
-  detector input back to window and then frame coordinates.
+- :func:`shift_boxes` maps detections from window to frame coordinates (the letterbox's inverse, detector
+  input to window, is :func:`synloc_exp.models.detection.boxes_to_image`).
 """
 
 from __future__ import annotations
@@ -397,48 +397,3 @@ def shift_boxes(boxes, offsets) -> np.ndarray:
         raise ValueError(f"shift_boxes: offsets must end in 2 (x, y) or 4 (a window), got shape {o.shape}")
     xy = o[..., :2]
     return b + np.concatenate([xy, xy], axis=-1)
-
-
-def letterbox_params(widths, heights, input_size, center: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """Scale and padding that fit windows into the detector input, keeping the aspect ratio.
-
-    A window of ``w x h`` is resized by ``scale = min(in_w / w, in_h / h)`` to
-    ``round(w * scale) x round(h * scale)`` and padded to the input size, centred (``pad = (in - resized) //
-    2``) or at the top-left (``pad = 0``).
-
-    Args:
-        widths, heights: (N,) window sizes (scalars broadcast).
-        input_size: detector input side, an int or ``(in_w, in_h)``.
-        center: centre the resized window in the input (otherwise top-left).
-
-    Returns:
-        ``scale (N,)`` and ``pad (N, 2)`` as ``(pad_x, pad_y)``, both float64.
-    """
-    in_w, in_h = _pair(input_size, "letterbox_params: input_size", int)
-    w = np.atleast_1d(np.asarray(widths, dtype=np.float64))
-    h = np.atleast_1d(np.asarray(heights, dtype=np.float64))
-    if np.any(w <= 0) or np.any(h <= 0):
-        raise ValueError("letterbox_params: window widths and heights must be positive")
-    scale = np.minimum(in_w / w, in_h / h)
-    if not center:
-        return scale, np.zeros((len(scale), 2))
-    pad_x = (in_w - np.round(w * scale)) // 2
-    pad_y = (in_h - np.round(h * scale)) // 2
-    return scale, np.stack([pad_x, pad_y], axis=-1)
-
-
-def unletterbox_boxes(boxes, scale, pad) -> np.ndarray:
-    """Detector-input coordinates -> window coordinates (inverse of :func:`letterbox_params`).
-
-    Args:
-        boxes: (N, 4) xyxy in the detector input.
-        scale: scalar or (N,) from :func:`letterbox_params`.
-        pad: (2,) or (N, 2) ``(pad_x, pad_y)``.
-
-    Returns:
-        (N, 4) float64 xyxy in the window's pixels.
-    """
-    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-    p = np.asarray(pad, dtype=np.float64)
-    s = np.asarray(scale, dtype=np.float64)[..., None]
-    return (b - np.concatenate([p, p], axis=-1)) / s

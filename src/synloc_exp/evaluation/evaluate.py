@@ -325,12 +325,14 @@ def evaluate(
     out = Evaluation(metrics={}, threshold=float(threshold))
     for split, split_in in inputs.items():
         for tau in taus:
-            stats = prepared_statistics(split_in.locsim, float(tau), out.threshold)
+            stats = prepared_statistics(split_in.locsim, float(tau), out.threshold, label=split)
             out.locsim[(split, float(tau))] = stats
             out.metrics.update({f"{split}/{k}{tau_suffix(tau)}": float(stats[k]) for k in REPORTED_KEYS if k in stats})
         if split_in.surrogate is not None:
             for tau in taus:
-                stats = prepared_statistics(split_in.surrogate, float(tau), out.threshold)
+                stats = prepared_statistics(
+                    split_in.surrogate, float(tau), out.threshold, label=f"{split} bbox surrogate"
+                )
                 out.metrics.update(
                     {f"{split}/bbox_surrogate_{k}{tau_suffix(tau)}": float(stats[k]) for k in REPORTED_KEYS}
                 )

@@ -509,8 +509,14 @@ def summarize(
     score_threshold: float | None,
     iou_thrs: np.ndarray = LOCSIM_THRESHOLDS,
     rec_thrs: np.ndarray = RECALL_THRESHOLDS,
+    label: str | None = None,
 ) -> dict:
-    """The devkit's statistics: COCO AP/AR at "all"/100 and ``summarize_locsim`` at LocSim 0.5."""
+    """The devkit's statistics: COCO AP/AR at "all"/100 and ``summarize_locsim`` at LocSim 0.5.
+
+    A ``score_threshold`` above every detection score leaves no recall point at or above it; the devkit then
+    reads the last one (recall 1.0) and so does this, with a warning naming ``label`` (the split) and the
+    threshold: a threshold chosen on another split (val) that this one's scores never reach.
+    """
     at50 = iou_thrs == 0.5
     precision = np.squeeze(acc.precision[at50])
     scores = np.squeeze(acc.scores[at50])
@@ -523,6 +529,15 @@ def summarize(
     else:
         threshold = score_threshold
     i = np.searchsorted(-scores, -threshold, "right") - 1
+    if i < 0:
+        log.warning(
+            "%s: score threshold %.6g is above every detection score (best %.6g); precision, recall and F1 are "
+            "the devkit's at its last recall point (recall %.2f), not at the threshold",
+            label or "LocSim",
+            threshold,
+            float(scores.max()) if len(scores) else float("nan"),
+            rec_thrs[i],
+        )
     return {
         "map_locsim": _mean_valid(acc.precision),
         "ap50_locsim": _mean_valid(acc.precision[np.where(iou_thrs == 0.5)[0]]),
@@ -536,9 +551,11 @@ def summarize(
     }
 
 
-def prepared_statistics(prep: Prepared, tau: float, score_threshold: float | None) -> dict[str, float]:
+def prepared_statistics(
+    prep: Prepared, tau: float, score_threshold: float | None, label: str | None = None
+) -> dict[str, float]:
     """The LocSim statistics (:data:`LOCSIM_KEYS`) of prepared inputs at one ``tau``: one :func:`prepare`
-    serves every tau and threshold."""
+    serves every tau and threshold. ``label`` names the inputs (the split) in warnings."""
     if tau <= 0:
         raise ValueError(f"tau must be a positive distance in metres, got {tau}")
     n_images = len(prep.image_ids)
@@ -561,7 +578,8 @@ def prepared_statistics(prep: Prepared, tau: float, score_threshold: float | Non
         total = int(evaluated.sum())
         return float(((hits == gt_count) & evaluated).sum() / total) if total else float("nan")
 
-    stats = summarize(acc, frame_accuracy, score_threshold)
+    where = f"{label}, tau {tau:g}" if label else f"tau {tau:g}"
+    stats = summarize(acc, frame_accuracy, score_threshold, label=where)
     stats["num_gt"] = float(len(prep.gt_image))
     stats["num_detections"] = float(len(prep.dt_image))
     return stats

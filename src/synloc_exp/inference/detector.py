@@ -1,7 +1,9 @@
 """Batched detector inference over many images or crops at once, and loading a trained detector.
 
-Each input is letterboxed (:func:`synloc_exp.boxes.letterbox`) and decoded with the same
-:func:`~synloc_exp.boxes.postprocess` as validation, so training and inference see identical pixels and boxes.
+Each input is letterboxed (:func:`synloc_exp.boxes.letterbox`), decoded with the same
+:func:`~synloc_exp.models.detection.postprocess` and mapped back with the same
+:func:`~synloc_exp.models.detection.boxes_to_image` as validation, so training and inference see identical
+pixels and boxes.
 """
 
 from __future__ import annotations
@@ -13,8 +15,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from synloc_exp.boxes import letterbox, postprocess
+from synloc_exp.boxes import letterbox
 from synloc_exp.inference.checkpoints import read_network
+from synloc_exp.models.detection import boxes_to_image, postprocess
 from synloc_exp.models.rtmdet import RTMDet
 from synloc_exp.models.yolo26 import NETWORK as YOLO26_NETWORK
 from synloc_exp.models.yolo26 import YOLO26
@@ -58,11 +61,8 @@ def detect(
         batch = torch.from_numpy(np.stack([b[0] for b in boxed])).to(device).permute(0, 3, 1, 2)
         output = net(batch)
         dets = postprocess(output.cls_logits, output.boxes, score_threshold, iou_threshold, max_detections)
-        for (boxes, scores, _), (_, (sx, sy)), image in zip(dets, boxed, chunk, strict=True):
-            boxes = boxes / boxes.new_tensor([sx, sy, sx, sy])
-            height, width = image.shape[:2]
-            boxes[:, 0::2] = boxes[:, 0::2].clamp(0, width)
-            boxes[:, 1::2] = boxes[:, 1::2].clamp(0, height)
+        for (boxes, scores, _), (_, scale), image in zip(dets, boxed, chunk, strict=True):
+            boxes = boxes_to_image(boxes, scale, image.shape[1], image.shape[0])
             results.append((boxes.cpu().numpy().astype(np.float32), scores.cpu().numpy().astype(np.float32)))
     return results
 

@@ -1,8 +1,9 @@
 """Pose inference for the pipeline: every box of many frames in chunked, batched forward passes.
 
 ``estimate(model, frames, boxes)`` cuts one top-down crop per box (padding 1.25, the network's aspect),
-runs the network over all crops of all frames in chunks of ``batch_size`` (with flip test), decodes the
-SimCC logits and maps the keypoints back to frame pixels through each crop's inverse affine.
+runs the network over all crops of all frames in chunks of ``batch_size`` (with flip test, exact by default:
+:func:`~synloc_exp.models.simcc.flip_back_x`), decodes the SimCC logits and maps the keypoints back to frame
+pixels through each crop's inverse affine.
 """
 
 from __future__ import annotations
@@ -15,10 +16,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from synloc_exp.boxes import apply_affine, box_to_center_scale, invert_affine, warp_matrices
+from synloc_exp.boxes import apply_affine, box_to_center_scale, invert_affine, warp_matrices, xyxy_to_xywh
 from synloc_exp.inference.checkpoints import read_network
 from synloc_exp.models.rtmpose import RTMPose
-from synloc_exp.models.simcc import SimCCCodec, flip_average
+from synloc_exp.models.simcc import FLIP_MODES, SimCCCodec, flip_average
 
 
 def load_pose_net(checkpoint_path: str | os.PathLike, use_ema: bool = True) -> RTMPose:
@@ -55,6 +56,7 @@ def estimate(
     sigma: Sequence[float] | None = None,
     decode: str = "argmax",
     decode_beta: float = 10.0,
+    flip_mode: str = "exact",
 ) -> list[dict[str, np.ndarray]]:
     """Keypoints of every box of every frame.
 
@@ -65,14 +67,19 @@ def estimate(
         batch_size: crops per forward pass; crops of different frames share a pass.
         decode, decode_beta: how keypoints are read from the logits (``"argmax"`` or ``"expectation"``,
             :class:`~synloc_exp.models.simcc.SimCCCodec`).
+        flip_mode: how the mirrored crop's x logits are mapped back (:func:`~synloc_exp.models.simcc.flip_back_x`):
+            ``"exact"``, or ``"mmpose"``'s reversed bins (half an input pixel to the right at split 2).
 
     Returns F dicts: ``keypoints`` (N_f, K, 2) float64 frame pixels, ``scores`` (N_f, K) float32 SimCC
-    confidences (``min`` of the x and y maxima; <= 0 means invalid).
+    confidences (``min`` of the x and y raw logit maxima, as RTMPose; <= 0 means invalid) and
+    ``probabilities`` (N_f, K) float32 in [0, 1] (:meth:`~synloc_exp.models.simcc.SimCCCodec.probability`).
     """
     if len(frames) != len(boxes):
         raise ValueError(f"estimate: {len(frames)} frames but {len(boxes)} box arrays")
     if box_format not in ("xyxy", "xywh"):
         raise ValueError(f"estimate: box_format must be 'xyxy' or 'xywh', got {box_format!r}")
+    if flip_mode not in FLIP_MODES:
+        raise ValueError(f"estimate: flip_mode must be one of {FLIP_MODES}, got {flip_mode!r}")
     net = getattr(model, "inference_net", model)
     codec = SimCCCodec(net.input_size, sigma, net.simcc_split_ratio, decode, decode_beta)
     device = next(net.parameters()).device
@@ -82,7 +89,7 @@ def estimate(
     for frame, frame_boxes in zip(frames, boxes, strict=True):
         b = np.asarray(frame_boxes, dtype=np.float64).reshape(-1, 4)
         if box_format == "xyxy":
-            b = np.concatenate([b[:, :2], b[:, 2:] - b[:, :2]], axis=1)
+            b = xyxy_to_xywh(b)
         c, a = crop_boxes(frame, b, net.input_size, padding)
         crops.append(c)
         affines.append(a)
@@ -91,22 +98,30 @@ def estimate(
     all_affines = np.concatenate(affines) if affines else np.empty((0, 2, 3))
     keypoints = np.empty((len(all_affines), net.num_keypoints, 2))
     scores = np.empty((len(all_affines), net.num_keypoints), dtype=np.float32)
+    probabilities = np.empty_like(scores)
     try:
         for start in range(0, len(all_affines), batch_size):
             chunk = torch.from_numpy(all_crops[start : start + batch_size]).to(device)
             images = chunk.permute(0, 3, 1, 2).float()
             logits = net(images)
             if flip_test:
-                logits = flip_average(logits, net(images.flip(-1)), flip_indices)
+                logits = flip_average(logits, net(images.flip(-1)), flip_indices, net.simcc_split_ratio, flip_mode)
             kp, sc = codec.decode(*logits)
             keypoints[start : start + len(chunk)] = kp.cpu().numpy()
             scores[start : start + len(chunk)] = sc.float().cpu().numpy()
+            probabilities[start : start + len(chunk)] = codec.probability(*logits).cpu().numpy()
     finally:
         net.train(was_training)
     if len(all_affines):
         keypoints = apply_affine(all_affines, keypoints)
     out, start = [], 0
     for n in counts:
-        out.append({"keypoints": keypoints[start : start + n], "scores": scores[start : start + n]})
+        out.append(
+            {
+                "keypoints": keypoints[start : start + n],
+                "scores": scores[start : start + n],
+                "probabilities": probabilities[start : start + n],
+            }
+        )
         start += n
     return out

@@ -112,6 +112,17 @@ class SimCCCodec:
             location = torch.stack([idx_x, idx_y], dim=-1).to(torch.float32)
         return location / self.split, torch.minimum(max_x, max_y)
 
+    def probability(self, logits_x: torch.Tensor, logits_y: torch.Tensor) -> torch.Tensor:
+        """logits (N, K, Wb), (N, K, Hb) -> (N, K) in [0, 1]: the probability of the best bin under the
+        distribution the loss trains, ``softmax(decode_beta * logits)``, the smaller of the two axes'.
+
+        Unlike the raw-logit score of :meth:`decode` (unanchored: the loss sees logits only up to a constant),
+        it is comparable between crops and can scale a detection score.
+        """
+        p_x = torch.softmax(logits_x.float() * self.decode_beta, dim=-1).amax(-1)
+        p_y = torch.softmax(logits_y.float() * self.decode_beta, dim=-1).amax(-1)
+        return torch.minimum(p_x, p_y)
+
     def _expected_bin(self, logits: torch.Tensor) -> torch.Tensor:
         """(N, K, bins) logits -> (N, K) mean bin under ``softmax(decode_beta * logits)``."""
         probs = torch.softmax(logits.float() * self.decode_beta, dim=-1)
@@ -119,18 +130,53 @@ class SimCCCodec:
         return probs @ bins
 
 
+FLIP_MODES = ("exact", "mmpose")
+
+
+def flip_back_x(logits_x: torch.Tensor, split_ratio: float, mode: str = "exact") -> torch.Tensor:
+    """(N, K, Wb) x logits of a horizontally mirrored crop -> the same distribution on the unmirrored crop.
+
+    The image flip maps pixel ``x`` to ``W - 1 - x`` and bin ``b`` is pixel ``b / split_ratio``, so bin ``b`` of
+    the crop is bin ``split_ratio * (W - 1) - b`` of the mirror. ``"exact"`` reads the mirror there (linearly
+    between bins where ``split_ratio`` is not whole; the last ``split_ratio - 1`` bins, beyond the mirror's
+    first, get its lowest logit), so a keypoint at ``x`` decodes to ``x`` by argmax and by expectation.
+    ``"mmpose"`` reverses the bins, as mmpose's SimCC flip test does: that reads bin ``Wb - 1 - b``,
+    ``split_ratio - 1`` bins (half an input pixel at split 2) to the right. Assumes ``Wb == W * split_ratio``.
+    """
+    if mode not in FLIP_MODES:
+        raise ValueError(f"flip_back_x: mode must be one of {FLIP_MODES}, got {mode!r}")
+    reversed_x = logits_x.flip(-1)
+    if mode == "mmpose":
+        return reversed_x
+    bins = logits_x.shape[-1]
+    # Bin b of the crop is bin b + (split - 1) of the reversed mirror (a whole shift at split 2).
+    source = torch.arange(bins, dtype=torch.float64, device=logits_x.device) + (float(split_ratio) - 1.0)
+    outside = (source < 0) | (source > bins - 1)
+    source = source.clamp(0, bins - 1)
+    low = source.floor().long()
+    high = (low + 1).clamp(max=bins - 1)
+    frac = (source - low).to(logits_x.dtype)
+    back = reversed_x[..., low] * (1 - frac) + reversed_x[..., high] * frac
+    # Bins the mirror never saw (the crop's last split - 1) get its lowest logit: "not here".
+    return torch.where(outside, reversed_x.amin(-1, keepdim=True), back)
+
+
 def flip_average(
     logits: tuple[torch.Tensor, torch.Tensor],
     flipped_logits: tuple[torch.Tensor, torch.Tensor],
     flip_indices: Sequence[int],
+    split_ratio: float = 2.0,
+    mode: str = "mmpose",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Average the logits of a crop and of its horizontal mirror (each (N, K, bins)).
 
-    The mirror's x logits are reversed along the bins and both axes' channels swapped by ``flip_indices``
-    (for pelvis / pelvis_ground, ``[0, 1]``: both map to themselves), as mmpose's flip test does.
+    The mirror's x logits are mapped back by :func:`flip_back_x` (``mode``) and both axes' channels swapped by
+    ``flip_indices`` (for pelvis / pelvis_ground, ``[0, 1]``: both map to themselves). ``mode="mmpose"``, the
+    default, is mmpose's flip test (the bins reversed, half an input pixel off at split 2) and what the pose
+    models' validation selected their checkpoints with; inference passes ``pose.inference.flip_mode``.
     """
     index = torch.as_tensor(list(flip_indices), device=logits[0].device)
-    fx = flipped_logits[0].index_select(1, index).flip(-1)
+    fx = flip_back_x(flipped_logits[0].index_select(1, index), split_ratio, mode)
     fy = flipped_logits[1].index_select(1, index)
     return (logits[0] + fx) * 0.5, (logits[1] + fy) * 0.5
 

@@ -18,8 +18,8 @@ numpy's print options and an unset ``OMP_NUM_THREADS`` (it sets 1 for subprocess
 :class:`YOLO26Output`: the four fields of RTMDet's ``DetectorOutput`` (class logits (B, A, C); boxes (B, A, 4)
 xyxy in input pixels; anchor points (A, 2) at ``(j + 0.5) * stride``, stride 8 first; their strides) decoded as
 ultralytics' ``Detect`` head decodes them, plus ``head``, the head's raw output that its loss reads. The same
-``boxes.postprocess`` (score floor, top-k, NMS) then makes the detections, so every tiling, the localizer and
-the evaluation take a YOLO26 as they take an RTMDet.
+``models.detection.postprocess`` (score floor, top-k, NMS) then makes the detections, so every tiling, the
+localizer and the evaluation take a YOLO26 as they take an RTMDet.
 
 **Which head is decoded.** YOLO26 has two heads on the same features: one-to-many (top-10 assignment, needs NMS)
 and one-to-one (one positive per object, NMS-free; trained on detached features). Both are trained (ultralytics'

@@ -5,8 +5,9 @@ predicted score of the box's class, ``u`` the IoU of the predicted box with it) 
 become positives. Candidates are the anchors whose centre lies inside the box, or within ``center_radius``
 strides of its centre: the second rule keeps far-field players only a few pixels tall (smaller than a
 stride-8 cell) from getting no positive at all. An anchor claimed by several boxes goes to the one its
-prediction overlaps most. The soft classification target of a positive is ``t`` rescaled so that each box's
-best anchor gets that anchor's IoU: a quality (IoU-aware) target for the classification loss.
+prediction overlaps most (:func:`resolve_claims`, ultralytics' rule). The soft classification target of a
+positive is ``t`` rescaled so that each box's best anchor gets that anchor's IoU: a quality (IoU-aware) target
+for the classification loss.
 """
 
 from __future__ import annotations
@@ -37,6 +38,24 @@ def pairwise_box_iou(boxes1: torch.Tensor, boxes2: torch.Tensor, eps: float = 1e
     area1 = (boxes1[..., 2:] - boxes1[..., :2]).clamp(min=0).prod(-1)
     area2 = (boxes2[..., 2:] - boxes2[..., :2]).clamp(min=0).prod(-1)
     return inter / (area1[:, :, None] + area2[:, None, :] - inter + eps)
+
+
+def resolve_claims(pos: torch.Tensor, ious: torch.Tensor, eps: float = 1e-9) -> torch.Tensor:
+    """pos (B, M, A) bool top-k picks, ious (B, M, A) (0 where the anchor is no candidate of the box) -> pos
+    with every anchor picked by several boxes given to one of them.
+
+    As ultralytics' ``TaskAlignedAssigner.select_highest_overlaps`` (8.4): the anchor goes to the box its
+    prediction overlaps most among every box it is a candidate of, and stays a positive of that box even when
+    the box did not pick it (an anchor claimed twice never becomes background). Where those IoUs tie at 0 (an
+    untrained head), ultralytics takes box 0, which may not even hold the anchor; here the first box that
+    picked it.
+    """
+    multi = pos.sum(1) > 1  # (B, A)
+    if not bool(multi.any()):
+        return pos
+    best = (ious + pos * eps).argmax(1)  # (B, A)
+    sole = torch.zeros_like(pos).scatter_(1, best[:, None], True)
+    return torch.where(multi[:, None], sole, pos)
 
 
 class TaskAlignedAssigner:
@@ -107,12 +126,7 @@ class TaskAlignedAssigner:
         ranking = metric + TIE_BREAK * candidate * (1.0 + in_box + 1.0 / (1.0 + distance))
         top = ranking.topk(k, dim=-1).indices
         pos = torch.zeros_like(candidate).scatter_(-1, top, True) & candidate
-
-        claimed = pos.sum(1)  # (B, A)
-        if bool((claimed > 1).any()):
-            best = (ious + pos * self.eps).argmax(1)  # (B, A)
-            sole = torch.zeros_like(pos).scatter_(1, best[:, None], True)
-            pos = torch.where((claimed > 1)[:, None], sole & pos, pos)
+        pos = resolve_claims(pos, ious, self.eps)
 
         fg_mask = pos.any(1)
         gt_index = pos.to(torch.uint8).argmax(1)

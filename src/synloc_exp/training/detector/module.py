@@ -9,8 +9,9 @@ from typing import Any
 import lightning as L
 import torch
 
-from synloc_exp.boxes import postprocess
+from synloc_exp.boxes import xyxy_to_xywh
 from synloc_exp.evaluation import evaluate_boxes
+from synloc_exp.models.detection import boxes_to_image, postprocess
 from synloc_exp.models.rtmdet import RTMDet
 from synloc_exp.models.yolo26 import YOLO26
 from synloc_exp.training.detector.data import coco_ground_truth
@@ -115,10 +116,7 @@ class DetectorModule(L.LightningModule):
         )
         results = []
         for (boxes, scores, _), m in zip(dets, meta, strict=True):
-            sx, sy = m["scale"]
-            boxes = boxes / boxes.new_tensor([sx, sy, sx, sy])
-            boxes[:, 0::2] = boxes[:, 0::2].clamp(0, m["width"])
-            boxes[:, 1::2] = boxes[:, 1::2].clamp(0, m["height"])
+            boxes = boxes_to_image(boxes, m["scale"], m["width"], m["height"])
             results.append({"image_id": m["image_id"], "boxes": boxes.cpu().numpy(), "scores": scores.cpu().numpy()})
         return results
 
@@ -144,14 +142,9 @@ class DetectorModule(L.LightningModule):
         detections = [detections[i] for i in seen.values()]
         gt = coco_ground_truth(images, [m["gt_boxes"] for m in images], [m["gt_ignore"] for m in images])
         results = [
-            {
-                "image_id": int(det["image_id"]),
-                "category_id": 1,
-                "bbox": [float(x1), float(y1), float(x2 - x1), float(y2 - y1)],
-                "score": float(s),
-            }
+            {"image_id": int(det["image_id"]), "category_id": 1, "bbox": box.tolist(), "score": float(s)}
             for det in detections
-            for (x1, y1, x2, y2), s in zip(det["boxes"], det["scores"], strict=True)
+            for box, s in zip(xyxy_to_xywh(det["boxes"]), det["scores"], strict=True)
         ]
         stats = evaluate_boxes(gt, results)
         # Every rank evaluated the gathered set, so the values agree and need no reduction.
