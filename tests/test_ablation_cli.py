@@ -3,13 +3,26 @@
 from __future__ import annotations
 
 import json
+import math
+from pathlib import Path
 
 import pytest
 from mlflow.tracking import MlflowClient
 
 from conftest import run_in_workspace
+from locsim_reference import devkit_map_locsim
 
 ARMS = {"C", "B1", "B2", "A1", "A2", "GT", "bbox_bottom"}
+
+
+def _percent(value: float) -> str:
+    """LocSim as the summary prints it (x 100, two decimals), "--" for NaN."""
+    return "--" if math.isnan(value) else f"{100 * value:.2f}"
+
+
+def _artifact_json(client: MlflowClient, run_id: str, path: str, dst: Path):
+    dst.mkdir(parents=True, exist_ok=True)
+    return json.loads(Path(client.download_artifacts(run_id, path, str(dst))).read_text())
 
 
 @pytest.mark.slow
@@ -33,6 +46,25 @@ def test_smoke_ablation_sweep_end_to_end(tmp_path):
         artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
         assert {"config.yaml", "predictions", "submission", "pr_curve.png", "metrics.json"} <= artifacts, name
     assert "test/box_AP_S" in arms["A1"].data.metrics and "test/box_AP_S" not in arms["GT"].data.metrics
+    # No ground truth: the challenge split is localized and exported, never scored.
+    assert not any(k.startswith("challenge/") for run in arms.values() for k in run.data.metrics)
+    # What each arm logged is its metrics.json, and its mAP-LocSim the devkit's on its own predictions.
+    (gt_path,) = (tmp_path / "data").rglob("annotations/test.json")
+    gt = json.loads(gt_path.read_text())
+    for name, run in arms.items():
+        written = _artifact_json(client, run.info.run_id, "metrics.json", tmp_path / "artifacts" / name)
+        logged = run.data.metrics
+        assert all(logged[k] == v or (math.isnan(v) and math.isnan(logged[k])) for k, v in written.items()), name
+        predictions = _artifact_json(
+            client, run.info.run_id, "predictions/predictions_test.json", tmp_path / "artifacts" / name
+        )
+        assert logged["test/map_locsim"] == pytest.approx(devkit_map_locsim(gt, predictions), abs=1e-12), name
+        assert logged["test/bbox_surrogate_map_locsim"] == pytest.approx(
+            devkit_map_locsim(gt, predictions, surrogate=True), abs=1e-6
+        ), name
+    # The bbox_bottom arm places each athlete at its box's bottom centre: its mAP-LocSim is its surrogate.
+    bottom = arms["bbox_bottom"].data.metrics
+    assert bottom["test/map_locsim"] == pytest.approx(bottom["test/bbox_surrogate_map_locsim"], abs=1e-6)
     assert "test/gc_curve_mae_px" in arms["A1"].data.metrics
     # Training stages ran once each, as child runs of the experiment that first needed them.
     training = [r for r in runs if r.data.tags.get("stage") in ("train_detector", "train_pose")]
@@ -40,7 +72,13 @@ def test_smoke_ablation_sweep_end_to_end(tmp_path):
     summary = (tmp_path / "outputs" / "ablations" / "summary.md").read_text()
     for heading in ("Table 1", "Table 2", "upper bound", "Stages"):
         assert heading in summary
-    assert "A1 (this run)" in summary and "97.44" in summary
+    # The summary prints this run's numbers, not the paper's: Table 1's A1 row is A1's logged metrics.
+    a1 = arms["A1"].data.metrics
+    row = (
+        f"| test | A1 (this run) | {a1['test/box_AP']:.4f} | {_percent(a1['test/map_locsim'])} | "
+        f"{_percent(a1['test/map_locsim_tau5'])} |"
+    )
+    assert row in summary.splitlines()
     assert "summary.md" in {a.path for a in client.list_artifacts(parent_id)}
 
     second = run_in_workspace(["+sweeps=ablations", "scale=smoke"], tmp_path, timeout=900)
@@ -55,7 +93,13 @@ def test_one_experiment_at_smoke_scale_through_the_cli(tmp_path):
     run_in_workspace(["+experiment=A1", "scale=smoke", f"hydra.run.dir={tmp_path / 'run'}"], tmp_path, timeout=600)
     assert (tmp_path / "run" / "submission_test.zip").is_file()
     result = json.loads((tmp_path / "run" / "result.json").read_text())
-    assert result["experiment"] == "A1" and 0.0 <= result["metrics"]["test/map_locsim"] <= 1.0
+    assert result["experiment"] == "A1"
+    (gt_path,) = (tmp_path / "data").rglob("annotations/test.json")
+    predictions = json.loads((tmp_path / "run" / "predictions_test.json").read_text())
+    expected = devkit_map_locsim(json.loads(gt_path.read_text()), predictions)
+    assert result["metrics"]["test/map_locsim"] == pytest.approx(expected, abs=1e-12)
+    written = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert all(written[k] == v or (math.isnan(v) and math.isnan(written[k])) for k, v in result["metrics"].items())
 
 
 def test_localize_then_evaluate_through_the_cli(tmp_path):

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
-from synloc_exp.boxes import xywh_to_xyxy
+from synloc_exp.boxes import PAD_VALUE, xywh_to_xyxy
 from synloc_exp.data import SynLocDataset, load_annotations
 from synloc_exp.data.synthetic import generate
-from synloc_exp.evaluation import evaluate_boxes, evaluate_locsim
+from synloc_exp.evaluation import evaluate_locsim
 from synloc_exp.geometry import ray_cast_to_ground
 from synloc_exp.inference.localizer import Localizer, TilingSettings, bbox_bottom_centre
+from synloc_exp.models.rtmdet import DetectorOutput, RTMDet
 from synloc_exp.tiling import sahi_grid
 
 WIDTH, HEIGHT, SLICE = 480, 270, 160
@@ -38,10 +40,10 @@ class OracleLocalizer(Localizer):
         self.frame_of = {}
         self.detector = object()
 
-    def detect_frames(self, frames):
+    def detect_frames(self, frames, *args, **kwargs):
         self.frame_of = {id(f["image"]): f["image_id"] for f in frames}
         self.crop_origin = {}
-        return super().detect_frames(frames)
+        return super().detect_frames(frames, *args, **kwargs)
 
     def _detect(self, images, score_threshold):
         out = []
@@ -215,33 +217,6 @@ def test_unknown_strategy_is_rejected():
         TilingSettings(strategy="grid")
 
 
-@pytest.mark.parametrize("strategy", ["full", "sahi", "baat"])
-def test_tiny_untrained_models_end_to_end_give_scoreable_results(dataset, strategy):
-    import torch
-
-    from synloc_exp.models.rtmdet import RTMDet
-    from synloc_exp.models.rtmpose import RTMPose
-
-    torch.manual_seed(0)
-    detector = RTMDet(deepen_factor=0.167, widen_factor=0.125, num_classes=1)
-    pose = RTMPose(deepen_factor=0.167, widen_factor=0.125, input_size=(32, 64), hidden_dims=32, s=16)
-    settings = TilingSettings(
-        strategy=strategy, slice_size=SLICE, overlap=0.2, coarse_score=0.0, score_threshold=0.0, max_detections=20
-    )
-    localizer = Localizer(
-        settings, detector=detector, pose=pose, detector_input_size=160, num_workers=0, progress=False
-    )
-    results = localizer.run(dataset)
-    assert localizer.stats.frames == len(dataset)
-    assert len(results) + localizer.stats.dropped_rays == localizer.stats.detections
-    if results:
-        assert all(np.isfinite(r["position_on_pitch"]).all() for r in results)
-    stats = evaluate_locsim(dataset.coco, results)
-    assert 0.0 <= stats["map_locsim"] <= 1.0
-    boxes = evaluate_boxes(dataset.coco, results)
-    assert -1.0 <= boxes["AP"] <= 1.0
-
-
 def test_baat_statistics_are_reported_when_no_window_grew():
     from synloc_exp.inference.localizer import LocalizerStats
 
@@ -249,3 +224,195 @@ def test_baat_statistics_are_reported_when_no_window_grew():
     summary = stats.detection_summary()
     assert summary["baat_iterations_per_frame"] == 0.0 and summary["baat_ms_per_frame"] == 1.0
     assert "baat_iterations_per_frame" not in LocalizerStats(frames=2, windows=2).detection_summary()
+
+
+# -- known answer: a drawn frame, a detector that sees its letterboxed input, a pose model that sees its crop --
+
+KA_WIDTH, KA_HEIGHT, KA_INPUT = 480, 270, 320
+BACKGROUND, PERSON, MID = 20, 250, 135  # the letterbox pads with 114, below MID: padding is never a person
+PERSON_W, PERSON_H = 10, 24  # frame pixels; both under the SAHI overlap (0.2 * 160 = 32), so every person
+# lies whole in some window
+LENS = 0.6  # equidistant lens r = LENS * angle (normalized by the width): distort and undistort are exact
+
+
+def _ka_camera() -> np.ndarray:
+    """[R | t] with det R = -1 (the release's Blender convention): 10 m high, 30 m behind the pitch centre,
+    tilted 35 degrees below the horizon."""
+    tilt = np.deg2rad(125.0)
+    rotation = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(tilt), -np.sin(tilt)], [0.0, np.sin(tilt), np.cos(tilt)]])
+    position = np.array([0.0, -30.0, 10.0])
+    return -np.hstack([rotation, (-rotation @ position)[:, None]])
+
+
+def _pixel_to_ground(camera: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(N, 2) pixels -> (N, 2) pitch points, written from the camera model alone (not geometry.py's homography):
+    the pixel's viewing angle under the equidistant lens, the ray through the camera centre, its Z = 0 hit."""
+    n = (uv - [(KA_WIDTH - 1) / 2, (KA_HEIGHT - 1) / 2]) / KA_WIDTH
+    r = np.linalg.norm(n, axis=1, keepdims=True)
+    pinhole = n * np.tan(r / LENS) / np.maximum(r, 1e-12)
+    rotation, t = camera[:, :3], camera[:, 3]
+    centre = -np.linalg.solve(rotation, t)
+    rays = np.linalg.solve(rotation, np.concatenate([pinhole, np.ones((len(n), 1))], axis=1).T).T
+    hit = centre - rays * (centre[2] / rays[:, 2:3])
+    return hit[:, :2]
+
+
+def _metres_per_pixel(camera: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(N,) the largest ground displacement per pixel of image displacement at each pixel (the spectral norm
+    of the pixel -> ground Jacobian, by central differences of :func:`_pixel_to_ground`)."""
+    step = 1e-3
+    columns = [
+        (_pixel_to_ground(camera, uv + d) - _pixel_to_ground(camera, uv - d)) / (2 * step)
+        for d in ([step, 0.0], [0.0, step])
+    ]
+    jacobian = np.stack(columns, axis=2)  # (N, 2 ground, 2 pixel)
+    return np.linalg.norm(jacobian, ord=2, axis=(1, 2))
+
+
+def _drawn_scene():
+    """A 480 x 270 frame of PERSON-bright rectangles on a dark background, away from the frame's edges and each
+    other; rectangle ``[c1, r1, c2, r2]`` fills columns c1..c2 and rows r1..r2.
+
+    Returns the frame dict the localizer reads and the truth: boxes (N, 4) xyxy in pixel-edge coordinates
+    (``[c1, r1, c2 + 1, r2 + 1]``), ground keypoints (N, 2) (the bottom centre ``((c1 + c2) / 2, r2 + 0.5)``
+    in the pixel-centre coordinates of the camera model) and their pitch positions (N, 2)."""
+    camera = _ka_camera()
+    # Left columns and top rows: people at window corners, edges and centres of the 160-px SAHI grid.
+    corners = [
+        (30, 30),
+        (150, 40),
+        (300, 25),
+        (420, 60),
+        (60, 120),
+        (140, 130),
+        (235, 110),
+        (330, 140),
+        (440, 150),
+        (20, 200),
+        (120, 230),
+        (215, 205),
+        (310, 225),
+        (400, 215),
+    ]
+    image = np.full((KA_HEIGHT, KA_WIDTH, 3), BACKGROUND, dtype=np.uint8)
+    boxes, ground = [], []
+    for c1, r1 in corners:
+        c2, r2 = c1 + PERSON_W - 1, r1 + PERSON_H - 1
+        image[r1 : r2 + 1, c1 : c2 + 1] = PERSON
+        boxes.append([c1, r1, c2 + 1, r2 + 1])
+        ground.append([(c1 + c2) / 2, r2 + 0.5])
+    boxes, ground = np.array(boxes, dtype=np.float64), np.array(ground)
+    frame = {
+        "image": image,
+        "image_id": 1,
+        "width": KA_WIDTH,
+        "height": KA_HEIGHT,
+        "camera_matrix": camera,
+        "dist_poly": [0.0] * 7 + [LENS, 0.0],
+        "undist_poly": [0.0] * 7 + [1 / LENS, 0.0],
+        "annotations": [],
+    }
+    return frame, boxes, ground, _pixel_to_ground(camera, ground)
+
+
+def _blobs(gray: np.ndarray) -> list[tuple[slice, slice]]:
+    """(H, W) intensities -> the bounding slices of the connected regions brighter than MID."""
+    from scipy import ndimage
+
+    labels, _ = ndimage.label(gray > MID)
+    return [s for s in ndimage.find_objects(labels) if s is not None]
+
+
+class BlobDetector(RTMDet):
+    """A detector that sees only its (letterboxed) input: one box per bright region, in input pixels, scored
+    0.98, or 0.02 (below the tiling's score threshold) when the region touches the edge of the image inside
+    the letterbox, where a window cut the person. A wrong letterbox or a wrong inverse gives wrong boxes."""
+
+    SLOTS = 64
+
+    def __init__(self):
+        super().__init__(deepen_factor=0.167, widen_factor=0.125, num_classes=1)
+
+    def forward(self, images):
+        batch = images.shape[0]
+        logits = torch.full((batch, self.SLOTS, 1), -20.0)
+        boxes = torch.zeros((batch, self.SLOTS, 4))
+        for b, image in enumerate(images.permute(0, 2, 3, 1).cpu().numpy()):
+            content = (image != PAD_VALUE).any(-1)
+            height, width = content.any(1).sum(), content.any(0).sum()  # the image sits at the top left
+            for k, (rows, cols) in enumerate(_blobs(image.mean(-1))):
+                cut = cols.start == 0 or rows.start == 0 or cols.stop >= width or rows.stop >= height
+                logits[b, k, 0] = -4.0 if cut else 4.0
+                boxes[b, k] = torch.tensor([cols.start, rows.start, cols.stop, rows.stop], dtype=torch.float32)
+        return DetectorOutput(logits, boxes, torch.zeros((self.SLOTS, 2)), torch.ones(self.SLOTS))
+
+
+class BlobPose(torch.nn.Module):
+    """A pose network that sees only its crop: the bright region nearest the crop's centre, its centre
+    (pelvis) and bottom centre (pelvis_ground) in crop pixels, each as a one-bin peak (logit 1) of the SimCC
+    axes (bins ``round(coordinate * split)``)."""
+
+    input_size = (32, 64)
+    simcc_split_ratio = 2.0
+    num_keypoints = 2
+
+    def __init__(self):
+        super().__init__()
+        self.anchor = torch.nn.Parameter(torch.zeros(1))
+
+    def forward(self, images):
+        w, h = self.input_size
+        split = self.simcc_split_ratio
+        logits_x = torch.zeros((len(images), 2, int(w * split)))
+        logits_y = torch.zeros((len(images), 2, int(h * split)))
+        for i, image in enumerate(images.mean(1).cpu().numpy()):
+
+            def distance(blob):
+                rows, cols = blob
+                return abs((cols.start + cols.stop - 1) / 2 - (w - 1) / 2) + abs(
+                    (rows.start + rows.stop - 1) / 2 - (h - 1) / 2
+                )
+
+            blobs = _blobs(image)
+            if not blobs:  # a crop that missed its person: confidence 0
+                continue
+            rows, cols = min(blobs, key=distance)
+            x = (cols.start + cols.stop - 1) / 2
+            for k, y in enumerate(((rows.start + rows.stop - 1) / 2, rows.stop - 0.5)):
+                logits_x[i, k, round(x * split)] = 1.0
+                logits_y[i, k, round(y * split)] = 1.0
+        return logits_x, logits_y
+
+
+@pytest.mark.parametrize("strategy", ["full", "sahi", "baat"])
+def test_drawn_people_are_each_found_once_at_their_known_positions(strategy):
+    from scipy.optimize import linear_sum_assignment
+
+    frame, true_boxes, true_ground, true_xy = _drawn_scene()
+    settings = TilingSettings(strategy=strategy, slice_size=SLICE, overlap=0.2)
+    localizer = Localizer(
+        settings, detector=BlobDetector(), pose=BlobPose(), detector_input_size=KA_INPUT, num_workers=0, progress=False
+    )
+    results = localizer.run([frame])
+
+    # Boxes: thresholding at the middle intensity puts each edge within half a pixel of the resized input (area
+    # or linear resampling), so within 0.5 / scale frame pixels, scale the smallest letterbox factor in use (the
+    # whole frame's 320 / 480; windows are enlarged); 0.05 for the uint8 rounding of the edge pixel.
+    box_tol = 0.55 * KA_WIDTH / KA_INPUT
+    # Keypoints, in crop pixels: half a pixel for the thresholded edge, a quarter for the SimCC bin (split 2),
+    # half a pixel more for the mirrored branch when the flip test averages it in; times frame pixels per crop
+    # pixel (the crop spans the box padded by 1.25 at the net's aspect).
+    crop_scale = (PERSON_H + 2 * box_tol) * 1.25 / BlobPose.input_size[1]  # the boxes are narrower than 1:2
+    pixel_tol = (0.5 + 0.25 + 0.5) * crop_scale
+    position_tol = np.sqrt(2) * pixel_tol * _metres_per_pixel(frame["camera_matrix"], true_ground)
+
+    assert len(results) == len(true_boxes), f"{len(results)} results for {len(true_boxes)} people"
+    found_xy = np.array([r["position_on_pitch"] for r in results])
+    cost = np.linalg.norm(found_xy[:, None] - true_xy[None], axis=-1)
+    rows, cols = linear_sum_assignment(cost)
+    boxes = xywh_to_xyxy([results[r]["bbox"] for r in rows])
+    ground = np.array([results[r]["keypoints"][3:5] for r in rows])
+    np.testing.assert_array_less(np.abs(boxes - true_boxes[cols]), box_tol)
+    np.testing.assert_array_less(np.abs(ground - true_ground[cols]), pixel_tol)
+    np.testing.assert_array_less(cost[rows, cols], position_tol[cols])
+    assert localizer.stats.dropped_rays == 0

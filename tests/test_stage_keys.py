@@ -112,7 +112,29 @@ def _leaves(node, prefix=""):
         yield prefix[:-1], node
 
 
-def _mutated(value):
+# Leaves whose generic mutation is not a value the config accepts get a valid one instead, so that they are
+# checked like every other leaf.
+VALID_MUTATIONS = {
+    # The domain selects one of epochs_by_domain's entries by name: the other domain.
+    "detector.train_domain": lambda value: {"full": "sahi_crops", "sahi_crops": "full"}[value],
+    # The detector's input is letterboxed to a multiple of 32 (the network's largest stride).
+    "detector.input_size": lambda value: value + 32,
+    # The released frames come at full or half resolution.
+    "data.release.frames": lambda value: {"full": "half", "half": "full"}[value],
+}
+# (leaf, stage) pairs that no mutation leaves meaningful, with why; for these the stage must refuse the mutated
+# config with the error named here (checked, not skipped).
+REFUSED = {
+    # A crop cache's key is computed from the data module the node builds; a _target_ naming another class
+    # builds no data module at all.
+    ("detector.data._target_", "detector_crops"): InstantiationException,
+    ("pose.data._target_", "pose_crops"): InstantiationException,
+}
+
+
+def _mutated(value, path: str = ""):
+    if path in VALID_MUTATIONS:
+        return VALID_MUTATIONS[path](value)
     if isinstance(value, bool):
         return not value
     if isinstance(value, int):
@@ -165,28 +187,24 @@ def test_every_leaf_changes_exactly_the_stages_that_depend_on_it(base):
     inputs = {stage: _inputs(base, stage) for stage in STAGES}
     wrong = []
     container = OmegaConf.to_container(base, resolve=False)
+    checked = 0
     for path, value in _leaves(container):
         if path.startswith(("hydra", "paths", "logger")) or (isinstance(value, str) and "${" in value):
             continue  # interpolations are checked through the leaves they point to
         cfg = copy.deepcopy(base)
-        OmegaConf.update(cfg, path, _mutated(value), force_add=True)
-        try:
-            for root in ("detector", "pose", "tiling", "pipeline", "data", "grid", "trainer"):
-                _resolved(cfg, root)
-        except Exception:  # noqa: BLE001 - a mutated leaf another one interpolates by name
-            continue
+        OmegaConf.update(cfg, path, _mutated(value, path), force_add=True)
+        checked += 1
         for stage, spec in STAGES.items():
-            try:
-                changed = stage_key(spec(cfg)) != keys[stage]
-            except (
-                ValueError,
-                InstantiationException,
-            ):  # the stage refuses the mutated value (e.g. an input size not a multiple of 32)
+            if (path, stage) in REFUSED:
+                with pytest.raises(REFUSED[path, stage]):
+                    stage_key(spec(cfg))
                 continue
+            changed = stage_key(spec(cfg)) != keys[stage]
             expected = _inputs(cfg, stage) != inputs[stage]
             if changed != expected:
                 wrong.append(f"{stage}: {path}={value!r} -> key changed {changed}, expected {expected}")
     assert wrong == []
+    assert checked > 100, "the walk over the config's leaves found almost nothing to mutate"
 
 
 @pytest.mark.parametrize(

@@ -69,23 +69,37 @@ def test_release_format_round_trip(smoke_root, split):
     assert sorted(a["id"] for a in raw["annotations"]) == list(range(len(raw["annotations"])))
 
 
+@pytest.mark.devkit
 @pytest.mark.parametrize("split", SMOKE["splits"])
-def test_keypoints_are_the_camera_projection_and_ray_cast_back(smoke_root, split):
+def test_keypoints_are_the_devkit_projection_and_ray_cast_back(smoke_root, split, sskit):
+    # The reference is the devkit's camera model, not the generator's own projection: a generator that
+    # projected with a wrong convention (pixel centre, normalisation by height, a swapped polynomial) and wrote
+    # what it computed would agree with project_to_image but not with sskit.
+    import torch
+
     data = load_annotations(annotation_path(smoke_root, split))
     images = {im["id"]: im for im in data["images"]}
     assert data["annotations"], "a split without people"
     for ann in data["annotations"]:
         image = images[ann["image_id"]]
-        camera = np.asarray(image["camera_matrix"])
+        shape = (3, image["height"], image["width"])
+        camera, dist, undist = (torch.as_tensor(np.asarray(image[k], dtype=np.float64)) for k in _CALIBRATION)
         kp3d = np.asarray(ann["keypoints_3d"])[:, :3]
         kp = np.asarray(ann["keypoints"]).reshape(2, 3)
-        projected = project_to_image(camera, image["dist_poly"], kp3d, image["width"], image["height"])
-        np.testing.assert_allclose(kp[:, :2], projected, atol=0.01)
+        expected = sskit.unnormalize(sskit.world_to_image(camera, dist, torch.as_tensor(kp3d)), shape).numpy()
+        # The annotations are written to 0.01 px (JSON rounding) and the devkit computes in float64.
+        np.testing.assert_allclose(kp[:, :2], expected, atol=0.01)
         assert kp3d[1, 2] == 0.0 and np.allclose(kp3d[1, :2], kp3d[0, :2])
         assert 0.3 < kp3d[0, 2] < 1.3, "the pelvis is a joint at a body's height"
-        xy, valid = ray_cast_to_ground(camera, image["undist_poly"], kp[1:, :2], image["width"], image["height"])
+        ground = sskit.normalize(torch.as_tensor(kp[1:, :2]), shape)
+        xy = sskit.image_to_ground(camera, undist, ground).numpy()
+        np.testing.assert_allclose(xy[0, :2], ann["position_on_pitch"], atol=0.01)
+        mine, valid = ray_cast_to_ground(camera.numpy(), undist.numpy(), kp[1:, :2], image["width"], image["height"])
         assert valid[0]
-        np.testing.assert_allclose(xy[0], ann["position_on_pitch"], atol=0.01)
+        np.testing.assert_allclose(mine[0], ann["position_on_pitch"], atol=0.01)
+
+
+_CALIBRATION = ("camera_matrix", "dist_poly", "undist_poly")
 
 
 def test_boxes_come_from_visible_pixels(smoke_root):

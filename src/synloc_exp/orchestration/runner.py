@@ -13,16 +13,24 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from synloc_exp.data.format import SynLocFormatError
+from synloc_exp.data.release import ReleaseError
+from synloc_exp.evaluation.inputs import EvaluationInputError
 from synloc_exp.io import atomic_write
 from synloc_exp.orchestration.config import flatten
 from synloc_exp.orchestration.specs import prepare_data
 from synloc_exp.orchestration.tracking import MlflowTracker, NullTracker, git_commit
-from synloc_exp.orchestration.validation import validate_config
+from synloc_exp.orchestration.validation import ConfigError, validate_config
 from synloc_exp.training.trainer import seed_all
 
 log = logging.getLogger(__name__)
 
 TaskFn = Callable[[DictConfig, Any], dict[str, float]]
+
+# Errors whose message says what is wrong with the user's input and where: the entry point prints the message
+# alone (the traceback of the code that found it says nothing more); HYDRA_FULL_ERROR=1 shows it.
+BAD_INPUT_ERRORS = (SynLocFormatError, EvaluationInputError, ConfigError, ReleaseError, FileNotFoundError)
+BAD_INPUT_EXIT_CODE = 2
 
 
 class Terminated(KeyboardInterrupt):

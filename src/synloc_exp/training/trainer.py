@@ -261,11 +261,37 @@ def evaluate_checkpoint(
     return metrics
 
 
+def checkpoint_loads(checkpoint: Path) -> bool:
+    """Whether ``checkpoint`` reads whole as a Lightning checkpoint (a truncated or overwritten file does not)."""
+    try:
+        state = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    except Exception:  # noqa: BLE001 - torch reports damage as RuntimeError, EOFError, UnpicklingError, ...
+        return False
+    return isinstance(state, dict) and "state_dict" in state and "loops" in state
+
+
+def discard_damaged_checkpoints(name: str, checkpoint_dir: Path) -> None:
+    """Delete ``last.ckpt`` and ``best.ckpt`` of ``checkpoint_dir`` where they do not load, so that a rebuild
+    never reuses them. A damaged best also takes the last with it: a training resumed from the last keeps the
+    old best's score (in the checkpoint callback's state) and would not write the best weights again."""
+    last, best = checkpoint_dir / "last.ckpt", checkpoint_dir / "best.ckpt"
+    damaged = [path for path in (last, best) if path.is_file() and not checkpoint_loads(path)]
+    if best in damaged and last.is_file() and last not in damaged:
+        damaged.append(last)
+    for path in damaged:
+        log.warning("%s checkpoint %s is damaged or depends on a damaged one: deleting it", name, path)
+        path.unlink()
+    if damaged:
+        log.warning("%s training in %s starts again from scratch", name, checkpoint_dir.parent)
+
+
 def fit_resuming(cfg: DictConfig, stage: DictConfig, name: str, module, datamodule, out_dir: Path, tracker) -> Path:
-    """Fit ``module`` under the stage's Trainer, resuming from ``out_dir/checkpoints/last.ckpt`` when it exists;
-    a finished training returns at once and trains nothing. Logs ``<name>/train_wall_s``; returns the best
+    """Fit ``module`` under the stage's Trainer, resuming from ``out_dir/checkpoints/last.ckpt`` when it exists
+    and loads; a finished training returns at once and trains nothing. A checkpoint left there that does not
+    load is deleted first (:func:`discard_damaged_checkpoints`). Logs ``<name>/train_wall_s``; returns the best
     checkpoint (else the last)."""
     checkpoint_dir = Path(out_dir) / "checkpoints"
+    discard_damaged_checkpoints(name, checkpoint_dir)
     trainer = build_trainer(cfg, stage, Path(out_dir), tracker, checkpoint_dir)
     last, best = checkpoint_dir / "last.ckpt", checkpoint_dir / "best.ckpt"
     resume = last if last.is_file() else None
