@@ -122,9 +122,10 @@ def test_ground_truth_boxes_score_alike_on_either_download(roots, tmp_path):
     # pixels, must give the same figures whether the frames are 4K-shaped or half their size.
     metrics = {}
     for frames, root in roots.items():
-        run = tmp_path / frames
+        run, work = tmp_path / frames, tmp_path / f"work_{frames}"
+        work.mkdir()
         args = ["+experiment=GT", "pipeline.position=bbox_bottom", "scale=smoke", "data=synloc", f"data.root={root}"]
-        run_in_workspace([*args, f"hydra.run.dir={run}"], tmp_path / f"work_{frames}", timeout=300)
+        run_in_workspace([*args, f"hydra.run.dir={run}"], work, timeout=300)
         metrics[frames] = json.loads((run / "metrics.json").read_text())
     assert metrics["full"] == metrics["half"]
     assert metrics["full"]["test/map_locsim_tau5"] > 0.3, "the ground-truth box bottoms must localize people"
@@ -141,7 +142,10 @@ def test_any_split_the_release_carries_runs(roots, tmp_path):
         f"data.root={roots['full']}",
     ]
     splits = ["task.splits=[mini,challenge]", "task.threshold_split=mini", "task.consistency_splits=[mini]"]
+    (tmp_path / "work").mkdir()
     run_in_workspace([*args, *splits, f"hydra.run.dir={run}"], tmp_path / "work", timeout=300)
     metrics = json.loads((run / "metrics.json").read_text())
-    assert metrics["mini/map_locsim_tau5"] > 0.3 and not [k for k in metrics if k.startswith("challenge/")]
+    # Every ground-truth box scores 1, so the best-F1 threshold is midway to 0 (the devkit's rule): 0.5.
+    assert metrics["mini/score_threshold"] == 0.5 and "mini/map_locsim" in metrics
+    assert not [k for k in metrics if k.startswith(("challenge/", "val/"))]
     assert (run / "submission_challenge.zip").is_file()

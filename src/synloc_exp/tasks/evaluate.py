@@ -72,13 +72,13 @@ def run(cfg: DictConfig, tracker) -> dict[str, float]:
     scored = {s: p for s, p in predictions.items() if s not in unscored}
     if task.threshold_split in unscored:
         raise no_ground_truth(ground_truth[task.threshold_split].source)
-    if split in unscored and (task.submission is None or (threshold is None and not scored)):
-        needs = (
-            "task.submission=<zip>"
-            if task.submission is None
-            else "a threshold: task.val_metrics, task.score_threshold or task.val_predictions"
+    if split in unscored and task.submission is None:
+        raise no_ground_truth(ground_truth[split].source)
+    if split in unscored and threshold is None and not scored:
+        raise EvaluationInputError(
+            f"{ground_truth[split].source}: no ground truth to choose the submission's score threshold on: "
+            "expected task.val_metrics, task.score_threshold or task.val_predictions"
         )
-        raise EvaluationInputError(f"{no_ground_truth(ground_truth[split].source)}; it needs {needs}")
     if not scored:
         result = Evaluation(metrics={}, threshold=float(threshold))
     else:
@@ -108,7 +108,8 @@ def run(cfg: DictConfig, tracker) -> dict[str, float]:
         if any(k.startswith(p) for k in result.metrics)
     ]
     unscored_lines = [f"{s}: no ground truth, not scored (threshold {result.threshold:.4f})" for s in unscored]
-    print("\n".join([f"evaluation of {source}", metrics_table(rows, REPORTED_KEYS), *extra, *unscored_lines]))
+    table = [metrics_table(rows, REPORTED_KEYS)] if rows else []
+    print("\n".join([f"evaluation of {source}", *table, *extra, *unscored_lines]))
     return result.metrics
 
 
