@@ -2,18 +2,25 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import importlib.util
 import json
 import os
+import signal
+import socket
 import subprocess
 import sys
 import time
+import urllib.request
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+
+from synloc_exp.data.synthetic import DEFAULT_ARENA_SPLITS
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(__file__).resolve().parents[2] / "shared"
@@ -23,6 +30,19 @@ EXAMPLE = SHARED / "synloc-example"
 # told apart from one naming an index.
 FIRST_IMAGE_ID = 7001
 FIRST_ANN_ID = 9001
+# A synthetic benchmark of a few 480x270 frames per split, for the release-layout tests (a `data` node).
+SMALL_SYNTHETIC = {
+    "name": "synthetic",
+    "splits": ["train", "val", "test", "challenge"],
+    "width": 480,
+    "height": 270,
+    "num_images": {"train": 4, "val": 2, "test": 2, "challenge": 2},
+    "seed": 0,
+    "num_arenas": 17,
+    "arena_splits": DEFAULT_ARENA_SPLITS,
+    "people": [6, 12],
+    "workers": 1,
+}
 # An equidistant (f-theta) lens, r = 0.6 * angle: the two polynomials are exact inverses.
 F_THETA = 0.6
 DIST_POLY = [0.0] * 7 + [F_THETA, 0.0]
@@ -221,3 +241,43 @@ def assert_seeded_by_config():
         assert not all(torch.equal(first[k], other[k]) for k in first)
 
     return check
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def mlflow_server(command: str, uri: str, cwd: Path) -> Iterator[str]:
+    """``mlflow <command>`` (``server`` or ``ui``) on ``uri`` at a free localhost port, one worker; yields its
+    base URL once ``/health`` answers, and stops its whole process group (it forks workers) on the way out."""
+    port = free_port()
+    args = ["--backend-store-uri", uri, "--host", "127.0.0.1", "--port", str(port), "--workers", "1"]
+    server = subprocess.Popen(
+        [sys.executable, "-m", "mlflow", command, *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        cwd=cwd,
+        start_new_session=True,
+    )
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.time() + 90
+        while True:
+            try:
+                urllib.request.urlopen(base + "/health", timeout=2)
+                break
+            except OSError:
+                if time.time() > deadline or server.poll() is not None:
+                    pytest.fail(f"mlflow {command} did not start")
+                time.sleep(0.5)
+        yield base
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)
+        try:
+            server.wait(15)
+        except subprocess.TimeoutExpired:
+            os.killpg(server.pid, signal.SIGKILL)
+            server.wait(15)

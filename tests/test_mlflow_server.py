@@ -3,25 +3,14 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
-import socket
-import subprocess
-import sys
-import time
 import urllib.request
 from pathlib import Path
 
 import matplotlib.pyplot as plt
 import pytest
 
+from conftest import mlflow_server
 from synloc_exp.orchestration.tracking import MlflowTracker
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _post(base: str, path: str, body: dict) -> dict:
@@ -60,38 +49,7 @@ def logged_runs(tmp_path):
 
 def test_runs_are_served_by_the_mlflow_rest_api(logged_runs):
     uri, tmp_path, parent_id, child_id, failing_id = logged_runs
-    port = _free_port()
-    server = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "mlflow",
-            "server",
-            "--backend-store-uri",
-            uri,
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-            "--workers",
-            "1",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        cwd=tmp_path,
-        start_new_session=True,
-    )
-    base = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.time() + 90
-        while True:
-            try:
-                urllib.request.urlopen(base + "/health", timeout=2)
-                break
-            except OSError:
-                if time.time() > deadline or server.poll() is not None:
-                    pytest.fail("the MLflow server did not start")
-                time.sleep(0.5)
+    with mlflow_server("server", uri, tmp_path) as base:
         experiment = _get(base, "/api/2.0/mlflow/experiments/get-by-name?experiment_name=synloc-test")["experiment"]
         runs = _post(base, "/api/2.0/mlflow/runs/search", {"experiment_ids": [experiment["experiment_id"]]})["runs"]
         by_id = {run["info"]["run_id"]: run for run in runs}
@@ -110,11 +68,3 @@ def test_runs_are_served_by_the_mlflow_rest_api(logged_runs):
         artifacts = _get(base, f"/api/2.0/mlflow/artifacts/list?run_id={child_id}")
         assert "pr_curve.png" in {f["path"] for f in artifacts.get("files", [])}
         assert Path(tmp_path / "mlartifacts").is_dir()
-    finally:
-        # The server forks workers: stop the whole process group.
-        os.killpg(server.pid, signal.SIGTERM)
-        try:
-            server.wait(15)
-        except subprocess.TimeoutExpired:
-            os.killpg(server.pid, signal.SIGKILL)
-            server.wait(15)

@@ -4,20 +4,14 @@ description; the slow tier looks at the page in headless Chromium."""
 from __future__ import annotations
 
 import json
-import os
-import signal
-import socket
 import subprocess
-import sys
-import time
-import urllib.request
 from pathlib import Path
 
 import pytest
 from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 
-from conftest import run_in_workspace
+from conftest import mlflow_server, run_in_workspace
 from synloc_exp.orchestration import experiment
 from synloc_exp.orchestration.config import compose
 from synloc_exp.orchestration.experiment import run_experiment, split_datasets
@@ -168,12 +162,6 @@ def test_the_ui_address_opens_the_model_training_view():
     assert ui_url("http://h:1", "3", "abc") == "http://h:1/#/experiments/3/runs/abc?workflowType=machine_learning"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _browse(url: str, profile: Path, *output: str) -> str:
     """The page at ``url`` once its scripts settled: its DOM (``--dump-dom``) or a ``--screenshot=...``."""
     done = subprocess.run(
@@ -217,26 +205,7 @@ def test_mlflow_ui_opens_an_experiment_on_its_runs_table(tmp_path):
     assert set(_datasets(client, training.info.run_id)) == {"train", "val"}
     digests = {split: run.data.tags[f"data_fingerprint.{split}"] for split in ("train", "val", "test", "challenge")}
 
-    port = _free_port()
-    server = subprocess.Popen(
-        [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri, "--host", "127.0.0.1", "--port", str(port)]
-        + ["--workers", "1"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        cwd=tmp_path,
-        start_new_session=True,
-    )
-    base = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.time() + 90
-        while True:
-            try:
-                urllib.request.urlopen(base + "/health", timeout=2)
-                break
-            except OSError:
-                if time.time() > deadline or server.poll() is not None:
-                    pytest.fail("the MLflow server did not start")
-                time.sleep(0.5)
+    with mlflow_server("ui", uri, tmp_path) as base:
         runs_page = _browse(ui_url(base, experiment_id), tmp_path / "browser-1", "--dump-dom")
         assert "Send your first trace" not in runs_page  # the GenAI view's empty traces page
         assert f"runs/{run.info.run_id}" in runs_page and ">GT<" in runs_page  # the run's name, linked to its page
@@ -250,11 +219,3 @@ def test_mlflow_ui_opens_an_experiment_on_its_runs_table(tmp_path):
         _browse(ui_url(base, experiment_id), tmp_path / "browser-3", f"--screenshot={screenshot}")
         assert screenshot.stat().st_size > 0
         print(f"screenshot: {screenshot}")
-    finally:
-        # The server forks workers: stop the whole process group.
-        os.killpg(server.pid, signal.SIGTERM)
-        try:
-            server.wait(15)
-        except subprocess.TimeoutExpired:
-            os.killpg(server.pid, signal.SIGKILL)
-            server.wait(15)

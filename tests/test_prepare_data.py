@@ -14,6 +14,7 @@ from pathlib import Path
 import cv2
 import pytest
 
+from conftest import SMALL_SYNTHETIC
 from synloc_exp.data.release import (
     ReleaseError,
     download_release,
@@ -21,24 +22,13 @@ from synloc_exp.data.release import (
     find_archives,
     verify_release,
 )
-from synloc_exp.data.synthetic import DEFAULT_ARENA_SPLITS, MANIFEST, ensure_dataset
+from synloc_exp.data.synthetic import MANIFEST, ensure_dataset
 from synloc_exp.data.synthetic.release import PRIVATE_DIR, archive_dir
 from synloc_exp.orchestration.config import compose
 from synloc_exp.orchestration.tracking import NullTracker
 from synloc_exp.tasks import prepare_data
 
-SMALL = {
-    "name": "synthetic",
-    "splits": ["train", "val", "test", "challenge"],
-    "width": 480,
-    "height": 270,
-    "num_images": {"train": 4, "val": 2, "test": 2, "challenge": 2},
-    "seed": 0,
-    "num_arenas": 17,
-    "arena_splits": DEFAULT_ARENA_SPLITS,
-    "people": [6, 12],
-    "workers": 1,
-}
+SMALL = SMALL_SYNTHETIC
 
 
 def _release(base: Path, frames: str) -> Path:

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
+from conftest import SMALL_SYNTHETIC
 from synloc_exp.data.format import frame_scale, image_size, load_annotations
-from synloc_exp.data.synthetic import DEFAULT_ARENA_SPLITS, MANIFEST, dataset_root, ensure_dataset
+from synloc_exp.data.synthetic import MANIFEST, dataset_root, ensure_dataset
 from synloc_exp.data.synthetic.release import (
     PRIVATE_CHALLENGE,
     ReleaseSettings,
@@ -24,18 +25,7 @@ from synloc_exp.data.synthetic.release import (
 from synloc_exp.orchestration.config import compose
 
 SPLITS = ["train", "val", "test", "challenge"]
-SMALL = {
-    "name": "synthetic",
-    "splits": SPLITS,
-    "width": 480,
-    "height": 270,
-    "num_images": {"train": 4, "val": 2, "test": 2, "challenge": 2},
-    "seed": 0,
-    "num_arenas": 17,
-    "arena_splits": DEFAULT_ARENA_SPLITS,
-    "people": [6, 12],
-    "workers": 1,
-}
+SMALL = SMALL_SYNTHETIC
 RELEASE = {"layout": True, "frames": "full", "zips": True, "mini": 2}
 PUBLISHED = {"train.json", "val.json", "test.json", "challenge_public.json", "mini.json"}
 
