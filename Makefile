@@ -11,7 +11,7 @@ DEVKIT ?= /tmp/venv-devkit
 UPSTREAM ?= /tmp/venv-upstream
 
 .DEFAULT_GOAL := help
-.PHONY: help install test test-slow test-release test-upstream test-extras lint format bench ui demo ablations devkit-venv upstream-venv clean distclean
+.PHONY: help install test test-slow test-release test-upstream test-extras lint format bench ui demo ablations paper-dryrun devkit-venv upstream-venv clean distclean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  %-12s %s\n", $$1, $$2}'
@@ -51,6 +51,10 @@ format: $(STAMP) ## apply ruff's fixes and formatting
 bench: $(STAMP) ## print the benchmark figures (ONLY=name runs one file)
 	$(PY) benchmarks/run.py $(ONLY)
 
+.PHONY: gpu-check
+gpu-check: $(STAMP) ## RTMDet-m / RTMPose-X training steps/s and BAAT 4K frames/s on the GPU beside the CPU (ARGS=--dryrun, --cpu-only)
+	$(PY) tools/gpu_check.py $(ARGS)
+
 ui: $(STAMP) ## open the MLflow UI on the project's tracking database (prints the runs table's address; PORT=...)
 	@$(PY) -c "from synloc_exp.orchestration.tracking import ensure_experiment, ui_url; print('runs table:', ui_url('http://127.0.0.1:$(PORT)', ensure_experiment('sqlite:///$(DB)', 'synloc-exp')))"
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(DB) --host 127.0.0.1 --port $(PORT)
@@ -60,6 +64,18 @@ demo: $(STAMP) ## one experiment end to end (A1, demo scale)
 
 ablations: $(STAMP) ## the paper's ablation matrix (SCALE=demo|smoke|paper); tables in outputs/ablations/summary.md
 	$(PY) -m synloc_exp +sweeps=ablations scale=$(SCALE) $(ARGS)
+
+# The dry run's own outputs and cache, emptied before each run so that every stage is built and measured.
+DRYRUN       ?= $(CURDIR)/outputs/paper_dryrun
+DRYRUN_CACHE ?= $(CURDIR)/cache/paper_dryrun
+
+paper-dryrun: $(STAMP) ## the seven-arm ablation at the paper's networks and tiling, 2 4K frames per split, CPU, <= 20 min; prints each stage's RSS, disk, s per step, crop and frame
+	rm -rf $(DRYRUN) $(DRYRUN_CACHE)
+	start=$$(date +%s); \
+	$(PY) -m synloc_exp +sweeps=ablations scale=paper_dryrun paths.outputs_dir=$(DRYRUN) \
+		paths.cache_dir=$(DRYRUN_CACHE) hydra.sweep.dir=$(DRYRUN)/sweep $(ARGS) && \
+	$(PY) -m synloc_exp.reporting.dryrun $(DRYRUN)/sweep --cache-dir $(DRYRUN_CACHE) \
+		--tracking-uri "$${MLFLOW_TRACKING_URI:-sqlite:///$(DB)}" --wall-s $$(( $$(date +%s) - start ))
 
 devkit-venv: $(STAMP) ## a venv with the SynLoc devkit's own scorer (numpy<2), for golden fixtures and bench ratios
 	python3 -m venv $(DEVKIT)
