@@ -1,7 +1,8 @@
-"""A damaged training stage is rebuilt from what still loads, never from its damaged leftovers: each file the stage
-keeps (model.ckpt, checkpoints/best.ckpt, checkpoints/last.ckpt, run.json, stage.json) is damaged in a copy of
-a finished smoke stage, and the next run must give the weights of the undamaged training, which the next stage
-(the pose model's loader) reads."""
+"""A damaged training stage is rebuilt from what still loads, never from its damaged leftovers: each file a
+finished stage keeps (weights.pt, run.json, training.json, stage.json; its resume checkpoints are deleted once it
+is finished) is damaged in a copy of a finished smoke stage, and the next run must give the weights of the
+undamaged training, which the next stage (the pose model's loader) reads. A damaged checkpoint of an unfinished
+stage is covered by tests/test_stage_checkpoints.py."""
 
 from __future__ import annotations
 
@@ -56,10 +57,9 @@ def _damage(path: Path) -> None:
 
 # The files damaged, and whether the rebuild must train again (its best weights are gone) or can reuse them.
 CASES = {
-    "model": (["model.ckpt"], False),
-    "model_and_best": (["model.ckpt", "checkpoints/best.ckpt"], True),
-    "model_and_last": (["model.ckpt", "checkpoints/last.ckpt"], True),
+    "weights": (["weights.pt"], True),
     "run": (["run.json"], False),
+    "training": (["training.json"], False),
     "manifest": ([MANIFEST], False),
 }
 
@@ -87,13 +87,3 @@ def test_a_damaged_stage_is_rebuilt_from_what_loads(built, case, tmp_path, monke
     load_pose_net(rebuilt["checkpoint"])  # what the localize stage does with it
     again = _stage(cfg, copy_root)
     assert again.cached and again["checkpoint"] == rebuilt["checkpoint"]
-
-
-def test_a_damaged_best_checkpoint_beside_an_intact_model_keeps_the_stage(built, tmp_path):
-    cfg, cache_root, original = built
-    copy_root = tmp_path / "stages"
-    shutil.copytree(cache_root, copy_root)
-    _damage(copy_root / original.dir.relative_to(cache_root) / "checkpoints" / "best.ckpt")
-    kept = _stage(cfg, copy_root)
-    assert kept.cached
-    load_pose_net(kept["checkpoint"])

@@ -4,6 +4,7 @@ and batched inference."""
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -33,6 +34,7 @@ from synloc_exp.training.detector.data import (
     clip_to_window,
     collate,
     frame_windows,
+    strided_frames,
 )
 from synloc_exp.training.detector.loss import DetectionLoss, box_iou_loss, quality_focal_loss, varifocal_loss
 
@@ -544,3 +546,24 @@ def test_detect_maps_boxes_to_each_input():
     np.testing.assert_allclose(results[1][0], [[24, 24, 120, 216]], atol=1e-4)
     np.testing.assert_allclose(results[2][0], [[3.2, 3.2, 16, 28.8]], atol=1e-4)
     assert all(r[1].shape == (1,) and r[1][0] > 0.99 for r in results)
+
+
+def test_fitting_cuts_no_crop_cache_for_the_test_split(fake_root, tmp_path):
+    # Issue 25: the test split's crops were cut with every training; only what a stage reads is cut now.
+    datamodule = DetectorDataModule(fake_root, tmp_path, "sahi_crops", input_size=160, slice_size=160)
+    datamodule.prepare_data()
+    datamodule.setup("fit")
+    built = sorted(p.name.split("-")[0] for p in (tmp_path / "detector").iterdir() if p.is_dir())
+    assert built == ["train", "val"]
+    datamodule.setup("test")
+    assert len([p for p in (tmp_path / "detector").iterdir() if p.is_dir() and p.name.startswith("test-")]) == 1
+
+
+def test_validation_on_a_fixed_strided_subset_of_frames(fake_root, tmp_path):
+    assert strided_frames(10, 4) == [0, 3, 6, 9] and strided_frames(3, None) == [0, 1, 2] == strided_frames(3, 5)
+    whole = build_window_cache(fake_root, "val", tmp_path, "full", 160)
+    subset = build_window_cache(fake_root, "val", tmp_path, "full", 160, max_frames=1)
+    assert subset != whole, "the subset is its own cache"
+    frames = {item["frame_id"] for item in json.loads((subset / "index.json").read_text())["items"]}
+    all_frames = {item["frame_id"] for item in json.loads((whole / "index.json").read_text())["items"]}
+    assert len(frames) == 1 and frames < all_frames and min(all_frames) in frames

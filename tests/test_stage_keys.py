@@ -94,7 +94,7 @@ READS = {
     # the pixel scale.
     "train_detector": (("detector", "seed", "data.scale", "grid", "trainer"), ()),
     "train_pose": (("pose", "seed", "data.scale", "trainer"), ()),
-    "detect": (("tiling", "detector.input_size", "detector.inference", "data.scale"), ()),
+    "detect": (("tiling", "detector.input_size", "detector.inference", "data.scale", "pipeline.autocast"), ()),
     "localize": (("pipeline", "pose.inference", "data.scale"), ()),
 }
 NOT_TRAINING = ("name", "inference", "data.num_workers", "data.val_batch_size", "epochs_by_domain")

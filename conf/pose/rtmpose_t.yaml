@@ -10,6 +10,8 @@ init_input_size: null    # that checkpoint's input (w, h) when it differs from i
 num_threads: null        # torch intra-op threads while training / testing; null: torch's default
 monitor: val/world_err_median
 monitor_mode: min
+early_stopping:            # stop after `patience` validation rounds without `monitor` improving; null: off
+  patience: null           # the cosine keeps its horizon (trainer.max_epochs) either way
 inference:                 # how keypoints are read from the SimCC logits, at validation and in the pipeline
   decode: argmax           # RTMPose's best bin; `expectation`: the mean bin under softmax(decode_beta * logits)
   decode_beta: ${..module.loss_beta}
@@ -86,4 +88,4 @@ data:
 trainer:                   # merged over the top-level `trainer` node for this stage
   max_epochs: 700
   gradient_clip_val: 35.0
-  check_val_every_n_epoch: 1
+  check_val_every_n_epoch: 5   # the paper picks its best of 700 epochs on val; every epoch would cost 10-20 %

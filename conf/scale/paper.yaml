@@ -16,12 +16,24 @@ grid:
 # RTMDet-m's COCO file here, yolo26l.pt with detector=yolo26_l, RTMPose-X's Body-7 file.
 detector:
   init_checkpoint: ${synloc_weights:${paths.weights_dir},${detector.published_weights}}
+  data:
+    num_workers: ${synloc_workers:}  # from the machine's cores, one left to the main process (in no stage key)
+    # Validation every epoch on a fixed 1,000 of the ~9K val frames (8 crops each), evenly strided: the whole
+    # split at score 0.001 and 300 boxes is minutes of pycocotools per epoch.
+    val_max_frames: 1000
 pose:
   init_checkpoint: ${synloc_weights:${paths.weights_dir},${pose.published_weights}}
   init_input_size: [288, 384]  # the Body-7 weights' input (w, h)
+  # The cosine keeps its 700-epoch horizon; training stops after 10 validations (50 epochs) without a better
+  # val/world_err_median (the paper's best came at epoch 62 of 700).
+  early_stopping:
+    patience: 10
+  data:
+    num_workers: ${synloc_workers:}
 pipeline:
   device: cuda
-  num_workers: 6
+  autocast: true
+  num_workers: ${synloc_workers:}
   frames_per_batch: 4
   detector_batch_size: 16
   pose_batch_size: 256

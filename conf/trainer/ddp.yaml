@@ -4,4 +4,4 @@ accelerator: gpu
 devices: -1
 strategy: ddp
 sync_batchnorm: true
-precision: 16-mixed
+precision: ${synloc_precision:}  # as trainer=gpu

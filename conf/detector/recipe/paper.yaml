@@ -7,6 +7,8 @@ epochs: 20
 batch_size: 16
 monitor: val/AP
 monitor_mode: max
+early_stopping:            # stop after `patience` validation rounds without `monitor` improving; null: off
+  patience: null
 init_checkpoint: null      # a local checkpoint of the network to start from (the network's file says which kind)
 
 module:

@@ -163,6 +163,8 @@ class Localizer:
     ``detector`` is an ``RTMDet`` (None for ``gt``); ``pose`` the pose network (None for the
     ``bbox_bottom`` position, which needs no keypoints); ``pose_decode``, ``pose_decode_beta`` and
     ``pose_flip_mode`` how its keypoints are read from the logits (``pose.inference`` in the config).
+    ``autocast``: both networks under :func:`~synloc_exp.inference.detector.inference_autocast` on a CUDA
+    ``device`` (ignored elsewhere).
     """
 
     def __init__(
@@ -183,6 +185,7 @@ class Localizer:
         frames_per_batch: int = 4,
         num_workers: int = 1,
         device: str | torch.device = "cpu",
+        autocast: bool = False,
         progress: bool = True,
     ):
         if position not in POSITIONS:
@@ -205,6 +208,7 @@ class Localizer:
         self.frames_per_batch = frames_per_batch
         self.num_workers = num_workers
         self.device = torch.device(device)
+        self.autocast = autocast
         self.progress = progress
         self.stats = LocalizerStats()
 
@@ -220,6 +224,7 @@ class Localizer:
             iou_threshold=self.detector_nms_iou,
             max_detections=self.detector_max_detections,
             device=self.device,
+            autocast=self.autocast,
         )
 
     def _windows(self, t: TilingSettings, frame: dict, coarse: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
@@ -316,6 +321,7 @@ class Localizer:
             decode=self.pose_decode,
             decode_beta=self.pose_decode_beta,
             flip_mode=self.pose_flip_mode,
+            autocast=self.autocast,
         )
         return [(f["keypoints"], f["probabilities"]) for f in found]
 
@@ -347,6 +353,8 @@ class Localizer:
         return results
 
     def _loader(self, dataset, indices: Sequence[int] | None) -> DataLoader:
+        # Not pinned: the frames come as numpy arrays, which pinning leaves in pageable memory; what reaches the
+        # GPU is built from them in this process (letterboxed batches, pose crops).
         return DataLoader(
             _Frames(dataset, indices),
             batch_size=self.frames_per_batch,

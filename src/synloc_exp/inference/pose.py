@@ -3,7 +3,9 @@
 ``estimate(model, frames, boxes)`` cuts one top-down crop per box (padding 1.25, the network's aspect),
 runs the network over all crops of all frames in chunks of ``batch_size`` (with flip test, exact by default:
 :func:`~synloc_exp.models.simcc.flip_back_x`), decodes the SimCC logits and maps the keypoints back to frame
-pixels through each crop's inverse affine.
+pixels through each crop's inverse affine. On CUDA the network may run under autocast
+(:func:`~synloc_exp.inference.detector.inference_autocast`), its logits cast to float32 before the flip test
+and the decoding.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from torch import nn
 
 from synloc_exp.boxes import apply_affine, box_to_center_scale, invert_affine, warp_matrices, xyxy_to_xywh
 from synloc_exp.inference.checkpoints import read_network
+from synloc_exp.inference.detector import inference_autocast
 from synloc_exp.models.rtmpose import RTMPose
 from synloc_exp.models.simcc import FLIP_MODES, SimCCCodec, flip_average
 
@@ -43,6 +46,10 @@ def crop_boxes(
     return crops, invert_affine(matrices)
 
 
+def _float32(logits: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+    return tuple(t.float() for t in logits)
+
+
 @torch.no_grad()
 def estimate(
     model: nn.Module,
@@ -57,6 +64,7 @@ def estimate(
     decode: str = "argmax",
     decode_beta: float = 10.0,
     flip_mode: str = "exact",
+    autocast: bool = False,
 ) -> list[dict[str, np.ndarray]]:
     """Keypoints of every box of every frame.
 
@@ -69,6 +77,8 @@ def estimate(
             :class:`~synloc_exp.models.simcc.SimCCCodec`).
         flip_mode: how the mirrored crop's x logits are mapped back (:func:`~synloc_exp.models.simcc.flip_back_x`):
             ``"exact"``, or ``"mmpose"``'s reversed bins (half an input pixel to the right at split 2).
+        autocast: run the network under :func:`~synloc_exp.inference.detector.inference_autocast` (on CUDA
+            only).
 
     Returns F dicts: ``keypoints`` (N_f, K, 2) float64 frame pixels, ``scores`` (N_f, K) float32 SimCC
     confidences (``min`` of the x and y raw logit maxima, as RTMPose; <= 0 means invalid) and
@@ -101,11 +111,13 @@ def estimate(
     probabilities = np.empty_like(scores)
     try:
         for start in range(0, len(all_affines), batch_size):
-            chunk = torch.from_numpy(all_crops[start : start + batch_size]).to(device)
+            chunk = torch.from_numpy(all_crops[start : start + batch_size]).to(device, non_blocking=True)
             images = chunk.permute(0, 3, 1, 2).float()
-            logits = net(images)
-            if flip_test:
-                logits = flip_average(logits, net(images.flip(-1)), flip_indices, net.simcc_split_ratio, flip_mode)
+            with inference_autocast(device, autocast):
+                logits = _float32(net(images))
+                flipped = _float32(net(images.flip(-1))) if flip_test else None
+            if flipped is not None:
+                logits = flip_average(logits, flipped, flip_indices, net.simcc_split_ratio, flip_mode)
             kp, sc = codec.decode(*logits)
             keypoints[start : start + len(chunk)] = kp.cpu().numpy()
             scores[start : start + len(chunk)] = sc.float().cpu().numpy()

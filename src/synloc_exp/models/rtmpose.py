@@ -119,4 +119,7 @@ class RTMPose(nn.Module):
                 f"got {tuple(images.shape)}"
             )
         x = (images.to(self.mean.dtype) - self.mean) / self.std
+        if x.is_cuda:
+            # NHWC suits the tensor cores; on the CPU the layout stays NCHW, so CPU results are the same bits.
+            x = x.contiguous(memory_format=torch.channels_last)
         return self.head(self.backbone(x)[-1])

@@ -10,14 +10,37 @@ from synloc_exp.orchestration.paths import config_dir, default_tracking_uri, pro
 from synloc_exp.orchestration.weights import published_path
 
 
+# Imported when resolved, not with this module: composing a config (every CLI start) needs no torch.
+def mixed_precision() -> str:
+    """The Trainer precision of ``trainer=gpu``: ``bf16-mixed`` where the GPU computes in bfloat16, else
+    ``16-mixed`` (the half type of :func:`~synloc_exp.inference.detector.autocast_dtype`)."""
+    import torch
+
+    from synloc_exp.inference.detector import autocast_dtype
+
+    return "bf16-mixed" if autocast_dtype() == torch.bfloat16 else "16-mixed"
+
+
+def loader_workers() -> int:
+    """Data-loader workers from this machine's cores (:func:`~synloc_exp.training.sampling.loader_workers`)."""
+    from synloc_exp.training.sampling import loader_workers as from_cores
+
+    return from_cores()
+
+
 def register_resolvers() -> None:
-    """Resolvers used by ``conf/paths`` and ``conf/scale/paper.yaml``; safe to call more than once."""
+    """Resolvers used by ``conf/paths``, ``conf/trainer`` and ``conf/scale/paper.yaml``; safe to call more
+    than once. ``synloc_workers`` and ``synloc_precision`` read the machine they resolve on."""
     if not OmegaConf.has_resolver("synloc_root"):
         OmegaConf.register_new_resolver("synloc_root", lambda: str(project_root()))
     if not OmegaConf.has_resolver("synloc_tracking_uri"):
         OmegaConf.register_new_resolver("synloc_tracking_uri", default_tracking_uri)
     if not OmegaConf.has_resolver("synloc_weights"):
         OmegaConf.register_new_resolver("synloc_weights", published_path)
+    if not OmegaConf.has_resolver("synloc_workers"):
+        OmegaConf.register_new_resolver("synloc_workers", loader_workers)
+    if not OmegaConf.has_resolver("synloc_precision"):
+        OmegaConf.register_new_resolver("synloc_precision", mixed_precision)
 
 
 def compose(overrides: Sequence[str] = (), return_hydra_config: bool = False) -> DictConfig:

@@ -16,6 +16,7 @@ import shutil
 from collections.abc import Mapping
 from pathlib import Path
 
+from filelock import FileLock
 from omegaconf import DictConfig
 
 from synloc_exp.data.sources import (
@@ -26,6 +27,7 @@ from synloc_exp.data.sources import (
     split_has_ground_truth,
 )
 from synloc_exp.evaluation import Evaluation, evaluate
+from synloc_exp.inference.checkpoints import export_weights, exported_training
 from synloc_exp.io import atomic_path, read_json, write_json
 from synloc_exp.orchestration.models import build_localizer, train_model
 from synloc_exp.orchestration.specs import (
@@ -41,6 +43,7 @@ from synloc_exp.orchestration.stages import StageCache, StageResult, is_global_z
 from synloc_exp.orchestration.tracking import DESCRIPTION_TAG
 from synloc_exp.orchestration.validation import ConfigError
 from synloc_exp.reporting.experiment_report import log_experiment
+from synloc_exp.training.trainer import CHECKPOINT_DIR, OUTCOME, outcome_metrics
 
 log = logging.getLogger(__name__)
 
@@ -60,26 +63,66 @@ def split_datasets(cfg: DictConfig, root: Path, fingerprints: Mapping[str, str])
     ]
 
 
+# What a training stage keeps for inference: the served weights alone (export_weights).
+EXPORT = "weights.pt"
+
+
 def model_stage(cfg: DictConfig, model: str, cache: StageCache, tracker, fingerprints) -> StageResult:
     """The trained ``model`` (``detector`` or ``pose``), trained in a child run of the experiment that first
-    needs it and reused from the cache after."""
+    needs it and reused from the cache after.
+
+    The finished stage keeps ``weights.pt`` (the weights it serves, the EMA where the module kept one, without
+    optimizer state: :func:`~synloc_exp.inference.checkpoints.export_weights`), ``training.json`` (how the
+    training ended: horizon, early stopping or budget) and ``run.json``. Its resume checkpoints
+    (``checkpoints/last.ckpt``, ``best.ckpt``) exist only while it is unfinished: they are deleted once the
+    manifest has registered the export with its checksum. Rebuilt after a damaged manifest or run record, the
+    stage reuses an export that loads (one is written only when its training has finished); a damaged export
+    is trained again, resuming from ``last.ckpt`` while that remains."""
     name = f"train_{model}"
+    spec = model_spec(cfg, model, fingerprints)
 
     def build(folder: Path):
+        export = folder / EXPORT
         with tracker.child(name, tags={"stage": name, "stage_key": folder.name}) as child:
             splits = training_splits(cfg[model])
             child.log_datasets(split_datasets(cfg, data_root(cfg, splits), {s: fingerprints[s] for s in splits}))
-            checkpoint = Path(train_model(cfg, model, folder, child))
-            if not is_global_zero():
-                return {}, {}  # this rank took part in the training; rank 0 keeps its result
-            final = folder / "model.ckpt"
-            shutil.copyfile(checkpoint, final)
-            child.log_artifact(final, "checkpoints")
+            outcome = exported_training(export)
+            if outcome is None:
+                checkpoint = Path(train_model(cfg, model, folder, child))
+                if not is_global_zero():
+                    return {}, {}  # this rank took part in the training; rank 0 keeps its result
+                outcome = read_json(folder / OUTCOME)
+                export_weights(checkpoint, export, outcome)
+            else:
+                log.info("%s: %s holds the finished training's weights: not training again", name, export)
+                write_json(folder / OUTCOME, outcome, indent=1)
+                child.set_tags({f"{model}.stop_reason": outcome["stop_reason"]})
+                child.log_metrics(outcome_metrics(model, outcome))
+            child.log_artifact(export, "checkpoints")
             write_json(folder / "run.json", {"run_id": child.run_id})
-        return {"checkpoint": final, "run": folder / "run.json"}, {}
+        outputs = {"checkpoint": export, "training": folder / OUTCOME, "run": folder / "run.json"}
+        return outputs, outcome_metrics(model, outcome)
 
     # Every DDP rank of this run trains (the output folder names the run on all of them).
-    return cache.get_or_build(name, model_spec(cfg, model, fingerprints), build, job=str(cfg.paths.output_dir))
+    result = cache.get_or_build(name, spec, build, job=str(cfg.paths.output_dir))
+    if is_global_zero():
+        discard_resume_checkpoints(cache, name, spec)
+    return result
+
+
+def discard_resume_checkpoints(cache: StageCache, name: str, spec: Mapping) -> None:
+    """Delete a training stage's ``checkpoints/`` once the stage is finished: under the stage's lock (as
+    :meth:`StageCache.get_or_build` takes it, so a forced rebuild in another process keeps its own), only
+    while its manifest lists the export with a matching checksum. Also clears what a process killed between
+    the manifest and this deletion left."""
+    folder = cache.stage_dir(name, spec)
+    checkpoints = folder / CHECKPOINT_DIR
+    if not checkpoints.is_dir():
+        return
+    with FileLock(str(folder) + ".lock"):
+        if cache.lookup(name, spec, repair=False) is not None:
+            log.info("stage %s/%s is finished: deleting its resume checkpoints %s", name, folder.name, checkpoints)
+            shutil.rmtree(checkpoints)
 
 
 def model_stages(cfg: DictConfig, cache: StageCache, tracker, fingerprints):

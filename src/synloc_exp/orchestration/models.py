@@ -152,12 +152,16 @@ def grid_tiling(cfg: DictConfig) -> TilingSettings:
 
 def build_localizer(cfg: DictConfig, detector_checkpoint: Path | None = None, pose_checkpoint: Path | None = None):
     """The :class:`~synloc_exp.inference.localizer.Localizer` of ``cfg.tiling`` / ``cfg.pipeline`` over the
-    given checkpoints (either may be None where the strategy or the position needs no model)."""
+    given checkpoints (either may be None where the strategy or the position needs no model). On CUDA the pose
+    network's weights are NHWC, as its inputs there (RTMDet keeps NHWC everywhere)."""
     p = cfg.pipeline
+    pose = load_pose_net(pose_checkpoint) if pose_checkpoint is not None else None
+    if pose is not None and torch.device(p.device).type == "cuda":
+        pose = pose.to(memory_format=torch.channels_last)
     return Localizer(
         TilingSettings(**OmegaConf.to_container(cfg.tiling, resolve=True)),
         detector=load_detector(detector_checkpoint) if detector_checkpoint is not None else None,
-        pose=load_pose_net(pose_checkpoint) if pose_checkpoint is not None else None,
+        pose=pose,
         detector_input_size=cfg.detector.input_size,
         detector_batch_size=p.detector_batch_size,
         detector_nms_iou=cfg.detector.inference.nms_iou_threshold,
@@ -171,4 +175,5 @@ def build_localizer(cfg: DictConfig, detector_checkpoint: Path | None = None, po
         frames_per_batch=p.frames_per_batch,
         num_workers=p.num_workers,
         device=p.device,
+        autocast=p.autocast,
     )

@@ -37,8 +37,10 @@ DATA_READING = ("scale",)
 # Bumped when a stage's outputs change meaning (or its code computes another result from the same config), so
 # every cached stage of that name is rebuilt. 2: BatchNorm as mmpose / mmdet build it, and the RTMDet network;
 # localize 2: predictions in the annotation files' pixels (they were the frames'); train_detector 3: an anchor
-# claimed by two boxes stays a positive of the one it overlaps most (the assigner's ultralytics rule).
-STAGE_FORMAT = {"train_detector": 3, "train_pose": 2, "detect": 1, "localize": 2}
+# claimed by two boxes stays a positive of the one it overlaps most (the assigner's ultralytics rule);
+# train_detector 4, train_pose 3: the stage keeps a weights-only export (weights.pt) and training.json, its
+# resume checkpoints only while unfinished.
+STAGE_FORMAT = {"train_detector": 4, "train_pose": 3, "detect": 1, "localize": 2}
 
 
 def plain(node) -> Any:
@@ -148,6 +150,8 @@ def detect_spec(cfg: DictConfig, split: str, fingerprint: str, detector: StageRe
         "detector": detector.key if detector else None,
         "detector_input_size": cfg.detector.input_size if detector else None,
         "detector_inference": plain(cfg.detector.get("inference")) if detector else None,
+        # Half-precision inference on a GPU gives other boxes (no effect on the CPU, where it is off).
+        "autocast": bool(cfg.pipeline.get("autocast", False)) if detector else None,
     }
 
 

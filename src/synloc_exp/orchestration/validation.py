@@ -43,6 +43,7 @@ log = logging.getLogger(__name__)
 
 # Every value ``Trainer(precision=...)`` accepts (ints, strings and the legacy aliases), from Lightning itself.
 PRECISIONS = tuple(value for literal in get_args(_PRECISION_INPUT) for value in get_args(literal))
+TIMEDELTA_KEYS = ("weeks", "days", "hours", "minutes", "seconds", "milliseconds", "microseconds")
 
 
 class ConfigError(ValueError):
@@ -148,6 +149,18 @@ ANNOTATION_FILES = Check(
         and all(isinstance(f, str) and f.endswith(".json") and Path(f).name == f for f in v.values())
     ),
 )
+# What Lightning's Timer takes as ``Trainer(max_time=...)``: "DD:HH:MM:SS" or a dict of timedelta arguments.
+MAX_TIME = Check(
+    "a duration 'DD:HH:MM:SS' or a map such as {hours: 20}",
+    lambda v: (
+        (isinstance(v, str) and re.fullmatch(r"\d+:\d\d:\d\d:\d\d", v.strip()) is not None)
+        or (
+            isinstance(v, dict)
+            and bool(v)
+            and all(k in TIMEDELTA_KEYS and _is_number(x) and x >= 0 for k, x in v.items())
+        )
+    ),
+)
 
 # Dotted key -> what its value must be. Where code reads the key, the allowed values are that code's.
 RULES: dict[str, Check] = {
@@ -177,6 +190,7 @@ RULES: dict[str, Check] = {
     "pipeline.detector_batch_size": POSITIVE_INT,
     "pipeline.pose_batch_size": POSITIVE_INT,
     "pipeline.device": DEVICE,
+    "pipeline.autocast": BOOL,
     # The detector: its letterbox input must divide by the largest stride, 32.
     "detector.train_domain": one_of(DOMAINS),
     "detector.input_size": integer(1, multiple_of=32),
@@ -186,6 +200,7 @@ RULES: dict[str, Check] = {
     "detector.inference.nms_iou_threshold": PROBABILITY,
     "detector.inference.max_detections": POSITIVE_INT,
     "detector.init_checkpoint": PATH | NULL,
+    "detector.data.val_max_frames": POSITIVE_INT | NULL,
     # The pose model: RTMPose builds for sides that are multiples of 16 (mmpose ships multiples of 32).
     "pose.input_size": pair(integer(1, multiple_of=16)),
     "pose.sigma": pair(number(0, low_open=True)) | NULL,
@@ -198,8 +213,12 @@ RULES: dict[str, Check] = {
     "pose.inference.flip_mode": one_of(FLIP_MODES),
     "pose.data.batch_size": POSITIVE_INT,
     "pose.trainer.max_epochs": POSITIVE_INT,
+    # Early stopping after that many validation rounds without improvement (build_trainer).
+    "pose.early_stopping.patience": POSITIVE_INT | NULL,
+    "detector.early_stopping.patience": POSITIVE_INT | NULL,
     # Lightning and the data.
     "trainer.precision": one_of(PRECISIONS),
+    "trainer.max_time": MAX_TIME | NULL,
     "data.scale": one_of(["auto"]) | number(0, low_open=True),
     "data.width": POSITIVE_INT,
     "data.height": POSITIVE_INT,

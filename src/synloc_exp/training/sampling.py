@@ -6,6 +6,8 @@ new ones).
 :class:`EpochSampler` shuffles and hands every sample ``(index, augmentation seed)``; the datasets draw their
 augmentations from ``np.random.default_rng(augmentation seed)``. :class:`ResumableLoader` is the training
 DataLoader, which a resumed run starts where the trainer's restored progress says inside the epoch.
+:func:`loader_workers` is the worker count from the machine (``${synloc_workers:}`` in the configs) and
+:func:`pins_memory` whether a trainer's loaders pin their batches; neither changes what a loader yields.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from lightning.pytorch.accelerators import CUDAAccelerator
 from torch.utils.data import DataLoader, DistributedSampler
 
 # The streams of epoch_seeds: an epoch's sample order, each sample's augmentation draws.
@@ -27,6 +30,22 @@ def epoch_seeds(seed: int, stream: int, epoch: int, count: int = 1) -> np.ndarra
     """(count,) uint64 seeds of one use (``ORDER``, ``SAMPLE``) in one epoch of a run."""
     sequence = np.random.SeedSequence(int(seed) % 2**64, spawn_key=(stream, int(epoch)))
     return sequence.generate_state(count, np.uint64)
+
+
+def loader_workers(cap: int = 14) -> int:
+    """Data-loader workers for this machine: the cores this process may run on, one left to the main process
+    (which steps the model and collates), at most ``cap`` (more rarely pay for their memory and start-up)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity masks (macOS, Windows)
+        cores = os.cpu_count() or 1
+    return max(0, min(cores - 1, int(cap)))
+
+
+def pins_memory(trainer) -> bool:
+    """Whether the loaders of ``trainer`` (None outside one) pin their batches: on CUDA only, where page-locked
+    batches let Lightning's non-blocking copy to the GPU overlap with the step."""
+    return trainer is not None and isinstance(trainer.accelerator, CUDAAccelerator)
 
 
 def global_seed() -> int:
@@ -101,11 +120,13 @@ def train_loader(
     collate_fn: Callable | None = None,
     seed: int | None = None,
     trainer=None,
+    pin_memory: bool = False,
 ) -> ResumableLoader:
     """The shuffled training loader of ``dataset`` (the last partial batch dropped when there is a full one).
 
     ``seed``: None takes :func:`global_seed`. ``trainer``: the Lightning Trainer about to use it (a data
     module's ``self.trainer``; None outside one), for the DDP rank and the position in a resumed epoch.
+    ``pin_memory``: the DataLoader's (:func:`pins_memory` of the trainer).
     """
     seed = global_seed() if seed is None else int(seed)
     replicas, rank = (1, 0) if trainer is None else (trainer.world_size, trainer.global_rank)
@@ -118,6 +139,7 @@ def train_loader(
         num_workers=num_workers,
         persistent_workers=num_workers > 0,
         collate_fn=collate_fn,
+        pin_memory=pin_memory,
         # Worker seeds come from here rather than from torch's global generator, which stays the training's.
         generator=torch.Generator().manual_seed(seed),
         trainer=trainer,

@@ -4,6 +4,12 @@ A stage's config node (``cfg.detector``, ``cfg.pose``) carries its Trainer overr
 optional thread count; this module merges them over the top-level ``trainer`` node, builds a Trainer whose
 checkpoints are written atomically, and fits resuming from ``last.ckpt``.
 
+The schedule's horizon (``max_epochs``, the cosine's length) is separate from where training stops: early
+stopping on the stage's ``monitor`` after ``early_stopping.patience`` validation rounds without improvement, or
+the wall-clock budget ``max_time``. Either stop ends the stage as the horizon does: every checkpoint records
+whether its training stopped (:class:`StopRecord`), so a stopped training is finished and never resumed, and
+``training.json`` beside the checkpoints says how it ended (:func:`training_outcome`).
+
 Resuming equals not stopping: ``last.ckpt`` is written at the end of every epoch, validated or not, and at
 the batch where SIGINT or SIGTERM stopped the training, never inside a step; with it go the random states
 (:class:`TrainingRandomState`) and the position of the training loader (:mod:`synloc_exp.training.sampling`),
@@ -27,13 +33,22 @@ import lightning as L
 import numpy as np
 import torch
 from hydra.utils import instantiate
-from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint, Timer
+from lightning.pytorch.callbacks.early_stopping import EarlyStoppingReason
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 from omegaconf import DictConfig, OmegaConf
 
-from synloc_exp.io import atomic_path
+from synloc_exp.io import atomic_path, write_json
 
 log = logging.getLogger(__name__)
+
+# Where a training keeps its resumable state (``last.ckpt``, ``best.ckpt``) and how it ended, under its folder.
+CHECKPOINT_DIR = "checkpoints"
+OUTCOME = "training.json"
+# The entry of a Lightning checkpoint that says whether, and why, the training stopped there (StopRecord).
+STOP_KEY = "stop"
+# How a training ends: its horizon (max_epochs / max_steps), early stopping, or the wall-clock budget.
+HORIZON, EARLY_STOPPING, MAX_TIME = "horizon", "early_stopping", "max_time"
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -149,6 +164,32 @@ class TrainingRandomState(L.Callback):
             self._loaded = None
 
 
+def _stop_reason(trainer: L.Trainer) -> str | None:
+    """Why ``trainer`` is stopping before its horizon (:data:`EARLY_STOPPING`, :data:`MAX_TIME`), else None."""
+    if not trainer.should_stop:
+        return None
+    stopping = (c for c in trainer.callbacks if isinstance(c, EarlyStopping))
+    if any(c.stopping_reason != EarlyStoppingReason.NOT_STOPPED for c in stopping):
+        return EARLY_STOPPING
+    timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
+    remaining = timer.time_remaining() if timer is not None else None
+    return MAX_TIME if remaining is not None and remaining <= 0 else None
+
+
+class StopRecord(L.Callback):
+    """Writes into every checkpoint whether the training stops there (``checkpoint["stop"]``): early stopping or
+    the budget end a training before its horizon, which the loop counters a resume reads cannot tell. A stop's
+    ``last.ckpt`` is written after it is decided (at the end of the epoch the early stopping validated, or the
+    batch the budget ran out in)."""
+
+    def on_save_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict) -> None:
+        checkpoint[STOP_KEY] = {
+            "reason": _stop_reason(trainer),
+            "epoch": trainer.current_epoch + 1,
+            "step": trainer.global_step,
+        }
+
+
 def seed_all(seed: int) -> None:
     """Seed Python, numpy and torch, and leave the seed in ``PL_GLOBAL_SEED``, where Lightning and the training
     loaders (:func:`synloc_exp.training.sampling.global_seed`) read it.
@@ -194,8 +235,18 @@ def build_trainer(
 ) -> L.Trainer:
     """The stage's Trainer logging into the tracker's run, its checkpoints holding the random states; with
     ``checkpoint_dir``, keeps ``best.ckpt`` by the stage's ``monitor`` / ``monitor_mode`` and ``last.ckpt``, the
-    resumable state, at every epoch end and on SIGINT / SIGTERM."""
-    callbacks: list[L.Callback] = [TrainingRandomState()]
+    resumable state, at every epoch end and on SIGINT / SIGTERM. With ``early_stopping.patience``, stops after
+    that many validation rounds without an improvement of ``monitor``; the Trainer's ``max_time`` (Lightning's
+    ``Timer``, its elapsed time kept in the checkpoints) stops at the batch the budget runs out in."""
+    callbacks: list[L.Callback] = [TrainingRandomState(), StopRecord()]
+    patience = (stage.get("early_stopping") or {}).get("patience")
+    if patience is not None:
+        # Checked after each validation, so the patience counts validation rounds, not epochs.
+        callbacks.append(
+            EarlyStopping(
+                monitor=stage.monitor, mode=stage.monitor_mode, patience=int(patience), check_on_train_epoch_end=False
+            )
+        )
     if checkpoint_dir is not None:
         callbacks += [
             ModelCheckpoint(
@@ -219,16 +270,53 @@ def build_trainer(
         callbacks=callbacks,
         plugins=[AtomicCheckpointIO()],
         enable_checkpointing=checkpoint_dir is not None,
+        _convert_="all",  # plain values: Lightning's Timer takes a dict ``max_time``, not a DictConfig
     )
 
 
-def training_finished(checkpoint: Path, trainer: L.Trainer) -> bool:
-    """Whether ``checkpoint`` ends the training ``trainer`` would run (its ``max_epochs`` or ``max_steps``)."""
-    state = torch.load(checkpoint, map_location="cpu", weights_only=True, mmap=True)
+def _end(state: dict, trainer: L.Trainer) -> str | None:
+    """How the training of a checkpoint's ``state`` ended under ``trainer``'s horizon; None: it goes on."""
+    stopped = (state.get(STOP_KEY) or {}).get("reason")
+    if stopped is not None:
+        return stopped
     epochs = state["loops"]["fit_loop"]["epoch_progress"]["current"]["processed"]
     steps_done = trainer.max_steps != -1 and state["global_step"] >= trainer.max_steps
     epochs_done = trainer.max_epochs not in (None, -1) and epochs >= trainer.max_epochs
-    return steps_done or epochs_done
+    return HORIZON if steps_done or epochs_done else None
+
+
+def training_finished(checkpoint: Path, trainer: L.Trainer) -> bool:
+    """Whether ``checkpoint`` ends the training ``trainer`` would run: its ``max_epochs`` or ``max_steps``, or a
+    stop by early stopping or the budget (a stopped training is finished: it is never trained on)."""
+    return _end(torch.load(checkpoint, map_location="cpu", weights_only=True, mmap=True), trainer) is not None
+
+
+def training_outcome(last: Path, served: Path, trainer: L.Trainer) -> dict[str, Any]:
+    """How a finished training ended: ``stop_reason`` (:data:`HORIZON`, :data:`EARLY_STOPPING` or
+    :data:`MAX_TIME`), ``stopped_epoch`` (1-based: the epoch it stopped in, or the last of the horizon),
+    ``global_step``, the horizon (``max_epochs``, ``max_steps``), and the checkpoint it serves with its epoch."""
+    state = torch.load(last, map_location="cpu", weights_only=True, mmap=True)
+    reason = _end(state, trainer)
+    if reason is None:
+        raise ValueError(f"{last}: the training is not finished")
+    stop = state.get(STOP_KEY) or {}
+    epochs = state["loops"]["fit_loop"]["epoch_progress"]["current"]["processed"]
+    served_epoch = torch.load(served, map_location="cpu", weights_only=True, mmap=True)["epoch"] + 1
+    return {
+        "stop_reason": reason,
+        "stopped_epoch": int(stop["epoch"]) if reason != HORIZON else int(epochs),
+        "global_step": int(state["global_step"]),
+        "max_epochs": trainer.max_epochs,
+        "max_steps": trainer.max_steps,
+        "served": served.name,
+        "served_epoch": int(served_epoch),
+    }
+
+
+def outcome_metrics(name: str, outcome: dict[str, Any]) -> dict[str, float]:
+    """The numbers of a :func:`training_outcome` as ``<name>/<key>`` metrics."""
+    keys = ("stopped_epoch", "global_step", "served_epoch")
+    return {f"{name}/{key}": float(outcome[key]) for key in keys}
 
 
 def evaluate_checkpoint(
@@ -252,6 +340,7 @@ def evaluate_checkpoint(
         callbacks=[],
         enable_checkpointing=False,
         default_root_dir=str(checkpoint.parent),
+        _convert_="all",
     )
     with torch_threads(stage.get("num_threads")):
         results = trainer.test(module, datamodule=datamodule, verbose=False)[0]
@@ -287,10 +376,12 @@ def discard_damaged_checkpoints(name: str, checkpoint_dir: Path) -> None:
 
 def fit_resuming(cfg: DictConfig, stage: DictConfig, name: str, module, datamodule, out_dir: Path, tracker) -> Path:
     """Fit ``module`` under the stage's Trainer, resuming from ``out_dir/checkpoints/last.ckpt`` when it exists
-    and loads; a finished training returns at once and trains nothing. A checkpoint left there that does not
-    load is deleted first (:func:`discard_damaged_checkpoints`). Logs ``<name>/train_wall_s``; returns the best
-    checkpoint (else the last)."""
-    checkpoint_dir = Path(out_dir) / "checkpoints"
+    and loads; a finished training (its horizon reached, or stopped early or by the budget) returns at once and
+    trains nothing. A checkpoint left there that does not load is deleted first
+    (:func:`discard_damaged_checkpoints`). Writes how the training ended to ``out_dir/training.json``
+    (:func:`training_outcome`) and logs it (tag ``<name>.stop_reason``, metrics ``<name>/stopped_epoch`` ...) with
+    ``<name>/train_wall_s``; returns the best checkpoint (else the last)."""
+    checkpoint_dir = Path(out_dir) / CHECKPOINT_DIR
     discard_damaged_checkpoints(name, checkpoint_dir)
     trainer = build_trainer(cfg, stage, Path(out_dir), tracker, checkpoint_dir)
     last, best = checkpoint_dir / "last.ckpt", checkpoint_dir / "best.ckpt"
@@ -305,4 +396,13 @@ def fit_resuming(cfg: DictConfig, stage: DictConfig, name: str, module, datamodu
             trainer.fit(module, datamodule=datamodule, ckpt_path=str(resume) if resume else None)
         if tracker is not None:
             tracker.log_metrics({f"{name}/train_wall_s": time.perf_counter() - t0})
-    return best if best.is_file() else last
+    served = best if best.is_file() else last
+    if not trainer.is_global_zero:
+        return served  # rank 0 writes the checkpoints and says how the training ended
+    outcome = training_outcome(last, served, trainer)
+    write_json(Path(out_dir) / OUTCOME, outcome, indent=1)
+    log.info("%s training %s at epoch %d (serving %s)", name, outcome["stop_reason"], outcome["stopped_epoch"], served)
+    if tracker is not None:
+        tracker.set_tags({f"{name}.stop_reason": outcome["stop_reason"]})
+        tracker.log_metrics(outcome_metrics(name, outcome))
+    return served

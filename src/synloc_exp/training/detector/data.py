@@ -42,7 +42,7 @@ from synloc_exp.boxes import PAD_VALUE, resize_to_fit, xywh_to_xyxy
 from synloc_exp.data import SynLocDataset, dataset_fingerprint
 from synloc_exp.io import config_hash, read_json, write_json
 from synloc_exp.tiling import sahi_grid
-from synloc_exp.training.sampling import train_loader
+from synloc_exp.training.sampling import pins_memory, train_loader
 
 log = logging.getLogger(__name__)
 
@@ -100,8 +100,10 @@ def cache_key(
     min_size: float,
     jpeg_quality: int,
     scale: float = 1.0,
+    max_frames: int | None = None,
 ) -> dict[str, Any]:
-    """Everything that changes a cache's content (the slice and overlap only matter for crops)."""
+    """Everything that changes a cache's content (the slice and overlap only matter for crops; ``max_frames``
+    only when set)."""
     key: dict[str, Any] = {
         "version": CACHE_VERSION,
         "fingerprint": fingerprint,
@@ -114,7 +116,17 @@ def cache_key(
     }
     if domain == "sahi_crops":
         key.update(slice_size=int(slice_size), overlap=float(overlap))
+    if max_frames is not None:
+        key["max_frames"] = int(max_frames)
     return key
+
+
+def strided_frames(count: int, max_frames: int | None) -> list[int]:
+    """Indices of at most ``max_frames`` of ``count`` frames, evenly strided from the first to the last (all
+    of them when ``max_frames`` is None or not smaller): a fixed subset, the same on every run."""
+    if max_frames is None or max_frames >= count:
+        return list(range(count))
+    return sorted(set(np.linspace(0, count - 1, int(max_frames)).round().astype(int).tolist()))
 
 
 def build_window_cache(
@@ -131,8 +143,11 @@ def build_window_cache(
     scale: float = 1.0,
     images_root: str | os.PathLike | None = None,
     annotation_files: Mapping[str, str] | None = None,
+    max_frames: int | None = None,
 ) -> Path:
-    """Cut (or reuse) the cache of one split; returns its folder (``index.json`` + ``images/``).
+    """Cut (or reuse) the cache of one split; returns its folder (``index.json`` + ``images/``). ``max_frames``:
+    only that many of the split's frames, evenly strided (:func:`strided_frames`), e.g. a fixed validation
+    subset at paper scale.
 
     ``scale``, ``images_root`` and ``annotation_files`` are ``SynLocDataset``'s (frames at another resolution
     or in another folder than the annotations, e.g. the full-HD release). ``slice_size`` is in frame pixels.
@@ -154,6 +169,7 @@ def build_window_cache(
         min_size,
         jpeg_quality,
         scale,
+        max_frames,
     )
     folder = Path(cache_dir) / "detector" / f"{split}-{domain}-{config_hash(key)}"
     if (folder / INDEX_FILE).is_file():
@@ -169,7 +185,7 @@ def build_window_cache(
         shutil.rmtree(tmp, ignore_errors=True)
         (tmp / "images").mkdir(parents=True)
         items = []
-        for index in range(len(dataset)):
+        for index in strided_frames(len(dataset), max_frames):
             frame = dataset[index]
             anns = frame["annotations"]
             boxes = xywh_to_xyxy([a["bbox"] for a in anns]) if anns else np.zeros((0, 4))
@@ -467,6 +483,9 @@ class DetectorDataModule(L.LightningDataModule):
         flip_prob, scale_range, hsv_gains, mosaic_prob: training augmentations (``WindowDataset``).
         scale, images_root, annotation_files: ``SynLocDataset``'s, for frames at another resolution or in
             another folder, or annotation files of other names.
+        val_max_frames: validate on at most that many val frames, evenly strided (a fixed subset: at paper
+            scale the whole val split is ~72K crops at 300 boxes each, minutes of pycocotools per epoch); None:
+            all of them.
         seed: of the training order and augmentations (:mod:`synloc_exp.training.sampling`); None: the run's
             seed (``PL_GLOBAL_SEED``).
     """
@@ -495,6 +514,7 @@ class DetectorDataModule(L.LightningDataModule):
         scale: float = 1.0,
         images_root: str | os.PathLike | None = None,
         annotation_files: Mapping[str, str] | None = None,
+        val_max_frames: int | None = None,
         seed: int | None = None,
     ) -> None:
         super().__init__()
@@ -512,6 +532,7 @@ class DetectorDataModule(L.LightningDataModule):
         self.batch_size = int(batch_size)
         self.val_batch_size = int(val_batch_size or batch_size)
         self.num_workers = int(num_workers)
+        self.val_max_frames = None if val_max_frames is None else int(val_max_frames)
         self.min_visible_fraction = float(min_visible_fraction)
         self.min_size = float(min_size)
         self.jpeg_quality = int(jpeg_quality)
@@ -543,11 +564,8 @@ class DetectorDataModule(L.LightningDataModule):
             scale=self.scale,
             images_root=self.images_root,
             annotation_files=self.annotation_files,
+            max_frames=self.val_max_frames if stage == "val" else None,
         )
-
-    def prepare_data(self) -> None:
-        for stage in self.splits:
-            self.cache_folder(stage)
 
     def dataset(self, stage: str) -> WindowDataset:
         if stage not in self.datasets:
@@ -562,6 +580,8 @@ class DetectorDataModule(L.LightningDataModule):
         return self.datasets[stage]
 
     def setup(self, stage: str | None = None) -> None:
+        # Only the splits the stage reads are cut (under a file lock: DDP ranks wait for one builder), never
+        # the test split with every training.
         wanted = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("test",)}
         for name in wanted.get(stage, tuple(self.splits)):
             self.dataset(name)
@@ -573,11 +593,18 @@ class DetectorDataModule(L.LightningDataModule):
             num_workers=self.num_workers,
             persistent_workers=self.num_workers > 0,
             collate_fn=collate,
+            pin_memory=pins_memory(self.trainer),
         )
 
     def train_dataloader(self) -> DataLoader:
         return train_loader(
-            self.dataset("train"), self.batch_size, self.num_workers, collate, seed=self.seed, trainer=self.trainer
+            self.dataset("train"),
+            self.batch_size,
+            self.num_workers,
+            collate,
+            seed=self.seed,
+            trainer=self.trainer,
+            pin_memory=pins_memory(self.trainer),
         )
 
     def val_dataloader(self) -> DataLoader:

@@ -30,7 +30,7 @@ from torch.utils.data import Dataset
 from synloc_exp.boxes import apply_affine, box_to_center_scale, compose_affine, invert_affine, warp_matrices
 from synloc_exp.data import SynLocDataset, dataset_fingerprint
 from synloc_exp.io import config_hash, read_json, write_json
-from synloc_exp.training.sampling import train_loader
+from synloc_exp.training.sampling import pins_memory, train_loader
 
 log = logging.getLogger(__name__)
 
@@ -461,7 +461,10 @@ class PoseDataModule(L.LightningDataModule):
 
     def train_dataloader(self):
         dataset = PoseCropDataset(self.cache("train"), self.augment)
-        return train_loader(dataset, self.batch_size, self.num_workers, seed=self.seed, trainer=self.trainer)
+        pin = pins_memory(self.trainer)
+        return train_loader(
+            dataset, self.batch_size, self.num_workers, seed=self.seed, trainer=self.trainer, pin_memory=pin
+        )
 
     def _eval_loader(self, stage: str) -> torch.utils.data.DataLoader:
         return torch.utils.data.DataLoader(
@@ -469,6 +472,7 @@ class PoseDataModule(L.LightningDataModule):
             batch_size=self.val_batch_size,
             num_workers=self.num_workers,
             persistent_workers=self.num_workers > 0,
+            pin_memory=pins_memory(self.trainer),
         )
 
     def val_dataloader(self):
