@@ -17,8 +17,9 @@ from fake_frames import write_fake_split
 
 from synloc_exp.inference.detector import detect
 from synloc_exp.models.rtmdet import RTMDet
-from synloc_exp.training.detector.data import WindowDataset, build_window_cache, collate
 from synloc_exp.training.detector.loss import DetectionLoss
+from synloc_exp.training.detector.window_cache import WindowCacheSettings, build_window_cache
+from synloc_exp.training.detector.windows import WindowDataset, collate
 
 # (label, frame width, height, slice = input size, detector config: conf/detector/<name>.yaml)
 SCALES = [("demo", 960, 540, 320, "default"), ("paper", 3840, 2160, 1280, "rtmdet_m")]
@@ -74,7 +75,7 @@ def detect_rate(net: RTMDet, crops: list[np.ndarray], size: int, batch_size: int
 def bench_scale(report, tmp: Path, label: str, width: int, height: int, size: int, name: str) -> None:
     root = tmp / label
     write_fake_split(root, width, height, 2, 20, (0.02 * height, 0.15 * height), np.random.default_rng(0))
-    folder = build_window_cache(root, "train", tmp / "cache", "sahi_crops", size, size, 0.2)
+    folder = build_window_cache(root, "train", tmp / "cache", WindowCacheSettings("sahi_crops", size, size, 0.2))
     dataset = WindowDataset(folder, size, train=True)
     n = len(dataset)
     per_crop = timed(lambda: [dataset[i] for i in range(n)], 1) / n

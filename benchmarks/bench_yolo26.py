@@ -18,7 +18,8 @@ from bench_detector import detect_rate, train_step_rate
 from fake_frames import write_fake_split
 
 from synloc_exp.models.yolo26 import INSTALL_COMMAND, ultralytics_available
-from synloc_exp.training.detector.data import WindowDataset, build_window_cache, collate
+from synloc_exp.training.detector.window_cache import WindowCacheSettings, build_window_cache
+from synloc_exp.training.detector.windows import WindowDataset, collate
 
 SIZE = 320  # the demo's input and SAHI slice
 BATCH = 8
@@ -48,7 +49,9 @@ def run(report) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "demo"
         write_fake_split(root, 960, 540, 2, 20, (0.02 * 540, 0.15 * 540), np.random.default_rng(0))
-        folder = build_window_cache(root, "train", Path(tmp) / "cache", "sahi_crops", SIZE, SIZE, 0.2)
+        folder = build_window_cache(
+            root, "train", Path(tmp) / "cache", WindowCacheSettings("sahi_crops", SIZE, SIZE, 0.2)
+        )
         dataset = WindowDataset(folder, SIZE, train=True)
         batch = collate([dataset[i] for i in range(BATCH)])
         crops = [dataset.load(i)[0] for i in range(min(len(dataset), 8))]

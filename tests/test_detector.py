@@ -27,16 +27,16 @@ from synloc_exp.models.rtmdet import (
     map_mmdet_key,
 )
 from synloc_exp.training.detector.assigner import TaskAlignedAssigner
-from synloc_exp.training.detector.data import (
-    DetectorDataModule,
-    WindowDataset,
+from synloc_exp.training.detector.data import DetectorDataModule
+from synloc_exp.training.detector.loss import DetectionLoss, box_iou_loss, quality_focal_loss, varifocal_loss
+from synloc_exp.training.detector.window_cache import (
+    WindowCacheSettings,
     build_window_cache,
     clip_to_window,
-    collate,
     frame_windows,
     strided_frames,
 )
-from synloc_exp.training.detector.loss import DetectionLoss, box_iou_loss, quality_focal_loss, varifocal_loss
+from synloc_exp.training.detector.windows import WindowDataset, collate
 
 GRASS = (40, 140, 50)
 PERSON = (230, 30, 30)
@@ -435,7 +435,7 @@ def test_frame_windows_domains():
 
 
 def test_crop_cache_is_built_once_and_keyed(fake_root, tmp_path, monkeypatch):
-    folder = build_window_cache(fake_root, "train", tmp_path, "sahi_crops", 160, 160, 0.2)
+    folder = build_window_cache(fake_root, "train", tmp_path, WindowCacheSettings("sahi_crops", 160, 160, 0.2))
     ds = WindowDataset(folder, 160)
     assert len(ds) == 3 * len(frame_windows(480, 270, "sahi_crops", 160, 0.2))
     stamp = (folder / "index.json").stat().st_mtime_ns
@@ -446,12 +446,12 @@ def test_crop_cache_is_built_once_and_keyed(fake_root, tmp_path, monkeypatch):
         raise AssertionError("a cached split must not be read again")
 
     monkeypatch.setattr(data, "SynLocDataset", no_decoding)
-    assert build_window_cache(fake_root, "train", tmp_path, "sahi_crops", 160, 160, 0.2) == folder
+    assert build_window_cache(fake_root, "train", tmp_path, WindowCacheSettings("sahi_crops", 160, 160, 0.2)) == folder
     assert (folder / "index.json").stat().st_mtime_ns == stamp
     monkeypatch.undo()
-    other = build_window_cache(fake_root, "train", tmp_path, "sahi_crops", 160, 160, 0.3)
+    other = build_window_cache(fake_root, "train", tmp_path, WindowCacheSettings("sahi_crops", 160, 160, 0.3))
     assert other != folder
-    full = build_window_cache(fake_root, "train", tmp_path, "full", 160, 160, 0.2)
+    full = build_window_cache(fake_root, "train", tmp_path, WindowCacheSettings("full", 160, 160, 0.2))
     assert len(WindowDataset(full, 160)) == 3
 
 
@@ -463,7 +463,7 @@ def redness(image: np.ndarray, box: np.ndarray) -> float:
 
 @pytest.mark.parametrize("mosaic", [0.0, 1.0])
 def test_augmented_boxes_follow_the_pixels(fake_root, tmp_path, mosaic):
-    folder = build_window_cache(fake_root, "train", tmp_path, "sahi_crops", 160, 160, 0.2)
+    folder = build_window_cache(fake_root, "train", tmp_path, WindowCacheSettings("sahi_crops", 160, 160, 0.2))
     ds = WindowDataset(folder, 160, train=True, hsv_gains=(0, 0, 0), mosaic_prob=mosaic, scale_range=(0.7, 1.3))
     torch.manual_seed(0)
     checked = 0
@@ -481,7 +481,7 @@ def test_augmented_boxes_follow_the_pixels(fake_root, tmp_path, mosaic):
 
 
 def test_eval_samples_and_collate(fake_root, tmp_path):
-    folder = build_window_cache(fake_root, "val", tmp_path, "full", 160, 160, 0.2)
+    folder = build_window_cache(fake_root, "val", tmp_path, WindowCacheSettings("full", 160, 160, 0.2))
     ds = WindowDataset(folder, 160)
     sample = ds[0]
     sx, sy = sample["meta"]["scale"]
@@ -561,8 +561,8 @@ def test_fitting_cuts_no_crop_cache_for_the_test_split(fake_root, tmp_path):
 
 def test_validation_on_a_fixed_strided_subset_of_frames(fake_root, tmp_path):
     assert strided_frames(10, 4) == [0, 3, 6, 9] and strided_frames(3, None) == [0, 1, 2] == strided_frames(3, 5)
-    whole = build_window_cache(fake_root, "val", tmp_path, "full", 160)
-    subset = build_window_cache(fake_root, "val", tmp_path, "full", 160, max_frames=1)
+    whole = build_window_cache(fake_root, "val", tmp_path, WindowCacheSettings("full", 160))
+    subset = build_window_cache(fake_root, "val", tmp_path, WindowCacheSettings("full", 160, max_frames=1))
     assert subset != whole, "the subset is its own cache"
     frames = {item["frame_id"] for item in json.loads((subset / "index.json").read_text())["items"]}
     all_frames = {item["frame_id"] for item in json.loads((whole / "index.json").read_text())["items"]}

@@ -18,7 +18,7 @@ from synloc_exp.orchestration.config import compose
 from synloc_exp.orchestration.models import build_datamodule
 from synloc_exp.orchestration.specs import detect_spec, localize_spec, model_spec
 from synloc_exp.orchestration.stages import StageResult, stage_key
-from synloc_exp.training.detector import data as detector_data
+from synloc_exp.training.detector import window_cache
 from synloc_exp.training.pose import data as pose_data
 from synloc_exp.training.trainer import trainer_config
 
@@ -39,17 +39,7 @@ DETECTIONS = StageResult("detect", "detections-key", None, {})
 def _detector_crops(cfg) -> str:
     """The key of the detector's window cache of a split, from the data module the config builds."""
     dm = build_datamodule(cfg, "detector", Path("/nonexistent"))
-    return detector_data.cache_key(
-        "f",
-        dm.train_domain,
-        dm.input_size,
-        dm.slice_size,
-        dm.overlap,
-        dm.min_visible_fraction,
-        dm.min_size,
-        dm.jpeg_quality,
-        dm.scale,
-    )
+    return window_cache.cache_key("f", dm.cache_settings)
 
 
 def _pose_crops(cfg) -> str:

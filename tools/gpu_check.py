@@ -6,7 +6,7 @@ they find, see ``baat_4k``):
 
 - ``detector_train``: RTMDet-m (``RTMDet.from_preset("m", num_classes=1)``) at input 1280, batch 8 on the GPU and
   1 on the CPU: ``DetectorModule``'s own training step (the project's ``DetectionLoss``, AdamW, the EMA) in a
-  Lightning Trainer, on batches of the shape ``training.detector.data.collate`` yields (16 people-sized boxes per
+  Lightning Trainer, on batches of the shape ``training.detector.windows.collate`` yields (16 people-sized boxes per
   1280 crop), collated in loader workers and copied to the device every step as in training.
 - ``pose_train``: RTMPose-X at 288x384 (two keypoints), batch 128 / 2: ``PoseModule``'s training step (SimCC
   labels, the KL loss, AdamW, the EMA, gradient clipping at 35 as ``conf/pose/rtmpose_t.yaml``).
@@ -71,8 +71,8 @@ from synloc_exp.inference.localizer import Localizer, LocalizerStats, TilingSett
 from synloc_exp.io import write_json
 from synloc_exp.models.rtmdet import RTMDet
 from synloc_exp.models.rtmpose import RTMPose
-from synloc_exp.training.detector.data import collate
 from synloc_exp.training.detector.module import DetectorModule
+from synloc_exp.training.detector.windows import collate
 from synloc_exp.training.pose.module import PoseModule
 from synloc_exp.training.sampling import loader_workers
 

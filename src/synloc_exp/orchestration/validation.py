@@ -37,7 +37,7 @@ from synloc_exp.models.yolo26 import YOLO26, missing_extra_message, ultralytics_
 from synloc_exp.orchestration.specs import needs_detector, needs_pose
 from synloc_exp.orchestration.weights import INIT_KEY, missing_message
 from synloc_exp.tiling import MERGE_METHODS, MERGE_METRICS
-from synloc_exp.training.detector.data import DOMAINS
+from synloc_exp.training.detector.window_cache import DOMAINS
 
 log = logging.getLogger(__name__)
 

@@ -14,8 +14,8 @@ from synloc_exp.evaluation import evaluate_boxes
 from synloc_exp.models.detection import boxes_to_image, postprocess
 from synloc_exp.models.rtmdet import RTMDet
 from synloc_exp.models.yolo26 import YOLO26
-from synloc_exp.training.detector.data import coco_ground_truth
 from synloc_exp.training.detector.loss import DetectionLoss
+from synloc_exp.training.detector.windows import coco_ground_truth
 from synloc_exp.training.detector.yolo26_loss import YOLO26Loss
 from synloc_exp.training.distributed import gather_objects
 from synloc_exp.training.ema import ExpMomentumEMA
@@ -39,7 +39,7 @@ class DetectorModule(L.LightningModule):
             momentum ``(1 - m) * exp(-(1 + step) / gamma) + m``, so early steps nearly copy the weights;
             ``ema_momentum=None`` disables it. Validation, test, predict and ``load_detector`` use the EMA.
 
-    Batches are ``synloc_exp.training.detector.data.collate`` dicts. Validation and test log the loss and the twelve
+    Batches are ``synloc_exp.training.detector.windows.collate`` dicts. Validation and test log the loss and the twelve
     COCO box statistics (``val/AP50`` ...) in each sample's own pixel frame (the crop for ``sahi_crops``, the
     frame for ``full``). ``predict_step`` returns per sample ``{"image_id", "boxes" (N, 4) xyxy in the
     sample's pixels, "scores" (N,)}``.
