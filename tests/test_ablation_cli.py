@@ -46,8 +46,9 @@ def test_smoke_ablation_sweep_end_to_end(tmp_path):
         artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
         assert {"config.yaml", "predictions", "submission", "pr_curve.png", "metrics.json"} <= artifacts, name
     assert "test/box_AP_S" in arms["A1"].data.metrics and "test/box_AP_S" not in arms["GT"].data.metrics
-    # No ground truth: the challenge split is localized and exported, never scored.
-    assert not any(k.startswith("challenge/") for run in arms.values() for k in run.data.metrics)
+    # The embedded benchmark's own layout carries the challenge's ground truth, so it is scored here (the
+    # release's published form, without it, is tests/test_release_run.py's).
+    assert all("challenge/map_locsim" in run.data.metrics for run in arms.values())
     # What each arm logged is its metrics.json, and its mAP-LocSim the devkit's on its own predictions.
     (gt_path,) = (tmp_path / "data").rglob("annotations/test.json")
     gt = json.loads(gt_path.read_text())
@@ -99,7 +100,10 @@ def test_one_experiment_at_smoke_scale_through_the_cli(tmp_path):
     expected = devkit_map_locsim(json.loads(gt_path.read_text()), predictions)
     assert result["metrics"]["test/map_locsim"] == pytest.approx(expected, abs=1e-12)
     written = json.loads((tmp_path / "run" / "metrics.json").read_text())
-    assert all(written[k] == v or (math.isnan(v) and math.isnan(written[k])) for k, v in result["metrics"].items())
+    # metrics.json holds the evaluation; result.json adds the stages' throughput.
+    assert written and all(
+        result["metrics"][k] == v or (math.isnan(v) and math.isnan(result["metrics"][k])) for k, v in written.items()
+    )
 
 
 def test_localize_then_evaluate_through_the_cli(tmp_path):
