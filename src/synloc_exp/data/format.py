@@ -100,7 +100,7 @@ def _is_int(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
-def _inside_folder(file_name: str) -> bool:
+def inside_folder(file_name: str) -> bool:
     """A relative path that stays inside the folder it is joined to (on POSIX and Windows alike)."""
     posix, windows = PurePosixPath(file_name), PureWindowsPath(file_name)
     return bool(file_name) and not posix.is_absolute() and not windows.anchor and ".." not in windows.parts
@@ -113,7 +113,7 @@ def _check_image(image: Mapping, source: str, index: int) -> None:
             raise _fail(source, where, field, "present")
     if not _is_int(image["id"]):
         raise _fail(source, where, "id", "an integer", image["id"])
-    if not isinstance(image["file_name"], str) or not _inside_folder(image["file_name"]):
+    if not isinstance(image["file_name"], str) or not inside_folder(image["file_name"]):
         raise _fail(source, where, "file_name", "a relative path inside the split folder", image["file_name"])
     for field in ("width", "height"):
         if not _is_int(image[field]) or image[field] <= 0:

@@ -32,6 +32,7 @@ from synloc_exp.data.format import (
     has_ground_truth,
     image_dir,
     image_size,
+    inside_folder,
     load_annotations,
 )
 from synloc_exp.io import atomic_path
@@ -88,12 +89,6 @@ def find_archives(folder: str | os.PathLike) -> list[Path]:
     return archives
 
 
-def _unsafe(name: str) -> bool:
-    """A member name that would write outside the root (zip-slip): absolute, a drive, or with '..'."""
-    path = PurePosixPath(name.replace("\\", "/"))
-    return path.is_absolute() or ".." in path.parts or bool(re.match(r"^[A-Za-z]:", name))
-
-
 def archive_members(archive: str | os.PathLike) -> list[Member]:
     """The files of a release archive with their paths in the dataset root (its top folder dropped).
 
@@ -110,7 +105,7 @@ def archive_members(archive: str | os.PathLike) -> list[Member]:
             "delete it and download it again"
         ) from err
     for info in infos:
-        if _unsafe(info.filename):
+        if not inside_folder(info.filename):  # zip-slip: absolute, a drive or ".."
             raise ReleaseError(f"{archive}: member {info.filename!r} would be written outside the dataset root")
     files = [info for info in infos if not info.is_dir()]
     if not files:

@@ -20,6 +20,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from synloc_exp.data.format import GROUND_TRUTH_KEY, has_ground_truth
 from synloc_exp.io import read_json
 
 
@@ -81,7 +82,7 @@ def load_gt(gt, *, scoring: bool = True) -> GroundTruth:
     server that scores it, and read as having no people otherwise (its images for a submission's ids).
     """
     if isinstance(gt, GroundTruth):
-        if scoring and not gt.data.get("has_ground_truth", True):
+        if scoring and not has_ground_truth(gt.data):
             raise no_ground_truth(gt.source)
         return gt
     if isinstance(gt, str | os.PathLike):
@@ -95,10 +96,10 @@ def load_gt(gt, *, scoring: bool = True) -> GroundTruth:
         raise EvaluationInputError(f"ground truth: expected a path or a COCO dict, got {type(gt).__name__}")
     if not isinstance(data, Mapping):
         raise EvaluationInputError(f"{source}: expected a COCO dict, got {type(data).__name__}")
-    if "annotations" not in data or not data.get("has_ground_truth", True):
+    if "annotations" not in data or not has_ground_truth(data):
         if scoring:
             raise no_ground_truth(source)
-        data = {**data, "annotations": [], "has_ground_truth": False}
+        data = {**data, "annotations": [], GROUND_TRUTH_KEY: False}
     for field in ("images", "annotations"):
         if not isinstance(data.get(field), list):
             raise EvaluationInputError(f"{source}: top level: field {field!r}: expected a list")

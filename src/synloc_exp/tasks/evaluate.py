@@ -14,6 +14,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
+from synloc_exp.data.format import has_ground_truth
 from synloc_exp.data.sources import data_root, split_annotation_path
 from synloc_exp.evaluation import (
     REPORTED_KEYS,
@@ -68,7 +69,7 @@ def run(cfg: DictConfig, tracker) -> dict[str, float]:
     predictions = {s: load_results(path) for s, path in files.items()}
     results = predictions[split]
     # A split published without ground truth (the challenge) is exported for the server, never scored.
-    unscored = [s for s, gt in ground_truth.items() if not gt.data.get("has_ground_truth", True)]
+    unscored = [s for s, gt in ground_truth.items() if not has_ground_truth(gt.data)]
     scored = {s: p for s, p in predictions.items() if s not in unscored}
     if task.threshold_split in unscored:
         raise no_ground_truth(ground_truth[task.threshold_split].source)

@@ -120,13 +120,12 @@ def train_loader(
     collate_fn: Callable | None = None,
     seed: int | None = None,
     trainer=None,
-    pin_memory: bool = False,
 ) -> ResumableLoader:
     """The shuffled training loader of ``dataset`` (the last partial batch dropped when there is a full one).
 
     ``seed``: None takes :func:`global_seed`. ``trainer``: the Lightning Trainer about to use it (a data
-    module's ``self.trainer``; None outside one), for the DDP rank and the position in a resumed epoch.
-    ``pin_memory``: the DataLoader's (:func:`pins_memory` of the trainer).
+    module's ``self.trainer``; None outside one), for the DDP rank, the position in a resumed epoch and
+    whether batches are pinned (:func:`pins_memory`).
     """
     seed = global_seed() if seed is None else int(seed)
     replicas, rank = (1, 0) if trainer is None else (trainer.world_size, trainer.global_rank)
@@ -139,7 +138,7 @@ def train_loader(
         num_workers=num_workers,
         persistent_workers=num_workers > 0,
         collate_fn=collate_fn,
-        pin_memory=pin_memory,
+        pin_memory=pins_memory(trainer),
         # Worker seeds come from here rather than from torch's global generator, which stays the training's.
         generator=torch.Generator().manual_seed(seed),
         trainer=trainer,

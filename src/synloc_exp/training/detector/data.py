@@ -148,7 +148,6 @@ class DetectorDataModule(L.LightningDataModule):
             collate,
             seed=self.seed,
             trainer=self.trainer,
-            pin_memory=pins_memory(self.trainer),
         )
 
     def val_dataloader(self) -> DataLoader:

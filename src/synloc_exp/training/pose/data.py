@@ -461,10 +461,7 @@ class PoseDataModule(L.LightningDataModule):
 
     def train_dataloader(self):
         dataset = PoseCropDataset(self.cache("train"), self.augment)
-        pin = pins_memory(self.trainer)
-        return train_loader(
-            dataset, self.batch_size, self.num_workers, seed=self.seed, trainer=self.trainer, pin_memory=pin
-        )
+        return train_loader(dataset, self.batch_size, self.num_workers, seed=self.seed, trainer=self.trainer)
 
     def _eval_loader(self, stage: str) -> torch.utils.data.DataLoader:
         return torch.utils.data.DataLoader(
