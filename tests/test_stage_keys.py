@@ -59,7 +59,7 @@ STAGES = {
 # The synthetic dataset: what is generated, not where it goes, how many processes make it or how it is read.
 DATA_LOCATION = ("data.name", "data.root", "data.images_root", "data.splits", "data.workers", "data.scale")
 # What each stage reads (resolved config subtrees), and what of it cannot change its result.
-CROP_KEYS = ("min_visible_fraction", "min_size", "jpeg_quality", "train_domain", "input_size")
+CROP_KEYS = ("min_visible_fraction", "min_size", "jpeg_quality", "train_domain", "input_size", "pixels")
 READS = {
     "data": (("data",), DATA_LOCATION),
     "detector_crops": (
@@ -111,6 +111,8 @@ VALID_MUTATIONS = {
     "detector.input_size": lambda value: value + 32,
     # The released frames come at full or half resolution.
     "data.release.frames": lambda value: {"full": "half", "half": "full"}[value],
+    # A sample's pixels come from the JPEG cache or the frames.
+    "detector.data.pixels": lambda value: {"cache": "frames", "frames": "cache"}[value],
 }
 # (leaf, stage) pairs that no mutation leaves meaningful, with why; for these the stage must refuse the mutated
 # config with the error named here (checked, not skipped).
@@ -119,6 +121,8 @@ REFUSED = {
     # builds no data module at all.
     ("detector.data._target_", "detector_crops"): InstantiationException,
     ("pose.data._target_", "pose_crops"): InstantiationException,
+    # The zoom needs the frames' native pixels, which the JPEG cache of the base configs does not keep.
+    ("detector.data.zoom_prob", "detector_crops"): InstantiationException,
 }
 
 
@@ -143,6 +147,16 @@ def _resolved(cfg, key: str):
     return OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
 
 
+def _unread_detector_data(detector: dict) -> tuple[str, ...]:
+    """What the detector's training does not read of its data node: the pixels' source when the JPEG cache
+    (the JPEG quality when the frames), the zoom unless it is on for whole frames."""
+    data = detector["data"]
+    unread = ("detector.data.jpeg_quality",) if data["pixels"] == "frames" else ("detector.data.pixels",)
+    if not (data["zoom_prob"] > 0 and detector["train_domain"] == "full"):
+        unread += ("detector.data.zoom_prob", "detector.data.zoom_range")
+    return unread
+
+
 def _inputs(cfg, stage: str) -> dict:
     """The resolved leaves the stage reads that can change its result (the test's own definition)."""
     reads, ignored = READS[stage]
@@ -155,6 +169,8 @@ def _inputs(cfg, stage: str) -> dict:
         ignored = ignored + tuple(f"{model}.{k}" for k in NOT_TRAINING) + tuple(f"trainer.{k}" for k in TRAINER_RUNTIME)
         if stage == "train_detector" and resolved["detector"]["train_domain"] != "sahi_crops":
             reads = tuple(r for r in reads if r != "grid")
+        if stage == "train_detector":
+            ignored = ignored + _unread_detector_data(resolved["detector"])
     if stage == "detector_crops" and _resolved(cfg, "detector.train_domain") != "sahi_crops":
         reads = tuple(r for r in reads if r != "grid")
     if stage == "localize":

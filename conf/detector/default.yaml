@@ -35,3 +35,5 @@ module:
 data:
   val_batch_size: 32
   num_workers: 1
+  # The zoom of whole frames (issue 26) is off until measured; to try it on the full-frame detector:
+  # pixels: frames, zoom_prob: 0.5, zoom_range: [1.0, 3.0] (3: the 960x540 frames' native pixels at input 320).

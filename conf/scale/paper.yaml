@@ -18,6 +18,9 @@ detector:
   init_checkpoint: ${synloc_weights:${paths.weights_dir},${detector.published_weights}}
   data:
     num_workers: ${synloc_workers:}  # from the machine's cores, one left to the main process (in no stage key)
+    # Samples cut from the decoded frames by the loader workers: no 200-320 GB crop cache to cut before the first
+    # step, and the very pixels inference feeds the network (no JPEG re-encoding).
+    pixels: frames
     # Validation every epoch on a fixed 1,000 of the ~9K val frames (8 crops each), evenly strided: the whole
     # split at score 0.001 and 300 boxes is minutes of pycocotools per epoch.
     val_max_frames: 1000
@@ -30,6 +33,9 @@ pose:
     patience: 10
   data:
     num_workers: ${synloc_workers:}
+    # The crop cache (~680K crops of 42.5K 4K frames) cut by a pool of processes: null, one a core up to 8 (the
+    # cache is the same for any count, in no key).
+    cache_workers: null
 pipeline:
   device: cuda
   autocast: true

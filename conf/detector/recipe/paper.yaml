@@ -42,11 +42,17 @@ data:
   num_workers: 4
   min_visible_fraction: 0.25 # a person cut by a crop edge is kept (clipped) when >= 25 % of its box is inside
   min_size: 2.0
-  jpeg_quality: 95
+  jpeg_quality: 95           # of the cached samples (pixels: cache)
+  pixels: cache              # cache: samples cut once into JPEGs; frames: cut from the decoded frames by the loaders
   flip_prob: 0.5
   scale_range: [0.75, 1.25]
   hsv_gains: [0.015, 0.5, 0.3]
   mosaic_prob: 0.0
+  # Whole frames only (train_domain: full), needs pixels: frames: with probability zoom_prob a frame is seen at a
+  # zoom drawn in zoom_range times its fit-to-input scale (1: the whole frame; frame side / input side: native
+  # pixels, as the SAHI tiles of the B2 / A2 arms show people), as a random input-sized view.
+  zoom_prob: 0.0
+  zoom_range: [1.0, 1.0]
 
 # Used by the localization pipeline only (changing it retrains nothing).
 inference:

@@ -13,12 +13,12 @@ import cv2
 import numpy as np
 
 from synloc_exp.data.format import (
-    GROUND_TRUTH_KEY,
+    Records,
     SynLocFormatError,
     annotation_path,
+    annotation_table,
     check_image_file,
     image_dir,
-    load_annotations,
 )
 from synloc_exp.io import sha256_file
 
@@ -77,6 +77,11 @@ class SynLocDataset:
     another folder than the annotations (the full-HD images with the 4K annotation files).
     ``annotation_files`` maps split names to file names (``challenge_public.json``); a file without an
     ``annotations`` field has no ground truth (``has_ground_truth`` False, every frame without people).
+
+    The split is held as the columns of the process's :func:`~synloc_exp.data.format.annotation_table` (the
+    file is parsed once however many datasets open it) plus a few index arrays, and no dict per annotation:
+    data-loader workers share it rather than copying it. ``annotations(i)``, ``meta(i)`` and ``coco`` build
+    fresh dicts on each call (``coco``: the whole split, as :func:`scale_coco` of the loaded file gives it).
     """
 
     def __init__(
@@ -95,20 +100,39 @@ class SynLocDataset:
         self.ann_file = annotation_path(self.root, split, annotation_files)
         if not self.ann_file.is_file():
             raise FileNotFoundError(f"{self.ann_file}: annotation file of split {split!r} not found; {LAYOUT_HELP}")
-        declared = load_annotations(self.ann_file)
-        self._annotation_size = {im["id"]: (im["width"], im["height"]) for im in declared["images"]}
-        self.coco = scale_coco(declared, self.scale)
-        self.has_ground_truth = bool(self.coco[GROUND_TRUTH_KEY])
+        self.annotation_table = annotation_table(self.ann_file)
+        self.has_ground_truth = self.annotation_table.has_ground_truth
         self.image_dir = image_dir(self.images_root, split)
-        self.images = sorted(self.coco["images"], key=lambda im: im["id"])
-        self._by_image: dict[int, list[dict]] = {im["id"]: [] for im in self.images}
-        for ann in self.coco["annotations"]:
-            self._by_image[ann["image_id"]].append(ann)
+        images, annotations = self.annotation_table.images, self.annotation_table.annotations
+        ids = _int_column(images, "id")
+        self._order = np.argsort(ids, kind="stable")  # file position of the i-th frame by id
+        self._ids = ids[self._order]
+        self._declared = np.stack([_int_column(images, "width"), _int_column(images, "height")], 1)[self._order]
+        self._size = np.array([[round(v * self.scale) for v in row] for row in self._declared.tolist()], np.int64)
+        self._size = self._size.reshape(-1, 2)
+        names = images.values("file_name")
+        self._file_names = () if names is None else names  # a read-only array of the names (or a tuple)
+        # frame (by id) of each annotation; a frame's annotations in file order
+        frame = np.searchsorted(self._ids, _int_column(annotations, "image_id"))
+        self._ann_order = np.argsort(frame, kind="stable")
+        self._ann_start = np.concatenate([[0], np.cumsum(np.bincount(frame, minlength=len(ids)))])
+        self._images = images
+        self._annotations = annotations if self.scale == 1.0 else _scaled_annotations(annotations, self.scale)
         if check_images:
             self.check_images()
 
     def __len__(self) -> int:
-        return len(self.images)
+        return len(self._order)
+
+    @property
+    def coco(self) -> dict:
+        """The split as a COCO dict (fresh on each access): the loaded file at this dataset's pixel scale."""
+        images = self._images
+        if self.scale != 1.0 and len(self):
+            size = np.empty_like(self._size)
+            size[self._order] = self._size
+            images = images.replace(width=lambda _: size[:, 0], height=lambda _: size[:, 1])
+        return self.annotation_table.to_coco(images, self._annotations)
 
     def require_ground_truth(self, purpose: str) -> SynLocDataset:
         """``self``, or a :class:`SynLocFormatError` naming the file when the split has no ground truth."""
@@ -119,31 +143,37 @@ class SynLocDataset:
             )
         return self
 
+    def _image(self, index: int) -> dict[str, Any]:
+        """The ``id``, ``file_name``, ``width`` and ``height`` (at this scale) of frame ``index``."""
+        width, height = self._size[index].tolist()
+        file_name = str(self._file_names[self._order[index]])
+        return {"id": int(self._ids[index]), "file_name": file_name, "width": width, "height": height}
+
     def image_path(self, index: int) -> Path:
-        return self.image_dir / self.images[index]["file_name"]
+        return self.image_dir / str(self._file_names[self._order[index]])
 
     def check_images(self, indices=None) -> None:
         """Every (or the given) image file exists with its declared size and decodes to the end."""
         for index in range(len(self)) if indices is None else indices:
-            check_image_file(self.image_path(index), self.images[index], str(self.ann_file), index)
+            check_image_file(self.image_path(index), self._image(index), str(self.ann_file), index)
 
     def calibration(self, index: int) -> dict[str, Any]:
-        image = self.images[index]
+        position = self._order[index]
         return {
-            "camera_matrix": np.asarray(image["camera_matrix"], dtype=np.float64),
-            "dist_poly": np.asarray(image["dist_poly"], dtype=np.float64),
-            "undist_poly": np.asarray(image["undist_poly"], dtype=np.float64),
+            field: np.array(self._images.array(field)[position], dtype=np.float64)
+            for field in ("camera_matrix", "dist_poly", "undist_poly")
         }
 
     def annotations(self, index: int) -> list[dict]:
-        return self._by_image[self.images[index]["id"]]
+        """Fresh dicts of frame ``index``'s annotations, in the file's order."""
+        return self._annotations.rows(self._ann_order[self._ann_start[index] : self._ann_start[index + 1]])
 
     def read_image(self, index: int) -> np.ndarray:
         path = self.image_path(index)
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if bgr is None:
             raise SynLocFormatError(f"{self.ann_file}: images[{index}]: cannot read image file {path}")
-        image = self.images[index]
+        image = self._image(index)
         if bgr.shape[:2] != (image["height"], image["width"]):
             raise SynLocFormatError(
                 f"{self.ann_file}: images[{index}] (id {image['id']}): field 'width/height': expected the size "
@@ -153,13 +183,13 @@ class SynLocDataset:
 
     def meta(self, index: int) -> dict[str, Any]:
         """Everything of ``self[index]`` except the pixels (no decoding)."""
-        image = self.images[index]
+        image = self._image(index)
         return {
             "image_id": image["id"],
             "file_name": image["file_name"],
             "width": image["width"],
             "height": image["height"],
-            "annotation_size": self._annotation_size[image["id"]],  # (width, height) in the annotation file
+            "annotation_size": tuple(self._declared[index].tolist()),  # (width, height) in the annotation file
             **self.calibration(index),
             "annotations": self.annotations(index),
         }
@@ -169,6 +199,29 @@ class SynLocDataset:
             raise IndexError(index)
         index %= len(self)
         return {"image": self.read_image(index), **self.meta(index)}
+
+
+def _int_column(records: Records, field: str) -> np.ndarray:
+    """(N,) int64 field of validated records (an empty file has no columns)."""
+    values = records.array(field)
+    return np.zeros(0, np.int64) if values is None else values
+
+
+def _scaled_annotations(annotations: Records, scale: float) -> Records:
+    """:func:`scale_annotation` of every annotation, on the columns."""
+    if not len(annotations):
+        return annotations
+
+    def keypoints(flat: np.ndarray) -> np.ndarray:
+        out = flat.astype(np.float64)
+        out[:, 0::3] = scale * (out[:, 0::3] + 0.5) - 0.5
+        out[:, 1::3] = scale * (out[:, 1::3] + 0.5) - 0.5
+        return out
+
+    fields = {"bbox": lambda box: box.astype(np.float64) * scale, "keypoints": keypoints}
+    if "area" in annotations:
+        fields["area"] = lambda area: area.astype(np.float64) * scale * scale
+    return annotations.replace(**fields)
 
 
 def dataset_fingerprint(

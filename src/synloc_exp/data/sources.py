@@ -7,9 +7,8 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from synloc_exp.data.dataset import SynLocDataset, check_layout, dataset_fingerprint
-from synloc_exp.data.format import annotation_path, frame_scale, has_ground_truth, image_dir, load_annotations
+from synloc_exp.data.format import annotation_path, annotation_table, frame_scale, image_dir
 from synloc_exp.data.synthetic import ensure_dataset
-from synloc_exp.io import read_json
 
 
 def annotation_files(cfg: DictConfig) -> dict[str, str]:
@@ -51,7 +50,8 @@ def resolve_scale(root: Path, split: str, scale, images_root=None, annotation_fi
     if scale != "auto":
         return float(scale)
     ann_file = annotation_path(root, split, annotation_files)
-    return frame_scale(load_annotations(ann_file), str(ann_file), image_dir(images_root or root, split))
+    images = annotation_table(ann_file).images.rows(fields=("id", "file_name", "width", "height"))
+    return frame_scale({"images": images}, str(ann_file), image_dir(images_root or root, split))
 
 
 def split_scale(cfg: DictConfig, root: Path, split: str) -> float:
@@ -80,5 +80,6 @@ def split_fingerprint(cfg: DictConfig, split: str, root: Path | None = None) -> 
 
 
 def split_has_ground_truth(cfg: DictConfig, root: Path, split: str) -> bool:
-    """Whether ``split``'s annotation file carries ground truth (an ``annotations`` field)."""
-    return has_ground_truth(read_json(split_annotation_path(cfg, root, split)))
+    """Whether ``split``'s annotation file carries ground truth (an ``annotations`` field). The file is
+    validated and kept for the rest of the process (see :func:`~synloc_exp.data.format.annotation_table`)."""
+    return annotation_table(split_annotation_path(cfg, root, split)).has_ground_truth

@@ -20,7 +20,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from synloc_exp.data.format import GROUND_TRUTH_KEY, has_ground_truth
+from synloc_exp.data.format import GROUND_TRUTH_KEY, cached_annotation_table, has_ground_truth
 from synloc_exp.io import read_json
 
 
@@ -73,11 +73,13 @@ def load_results(results, source: str | None = None) -> Results:
 
 
 def load_gt(gt, *, scoring: bool = True) -> GroundTruth:
-    """An annotation file (parsed, not copied), a loaded COCO dict or a :class:`GroundTruth` -> :class:`GroundTruth`.
+    """An annotation file (parsed, not copied; or, when this process has already loaded it, rebuilt from its
+    :func:`~synloc_exp.data.format.annotation_table`), a loaded COCO dict or a :class:`GroundTruth` ->
+    :class:`GroundTruth`.
 
     Only the structure is checked here (``images`` and ``annotations`` lists of dicts); the metrics check the
-    fields they read, so the cost is that of parsing (``synloc_exp.data.load_annotations`` copies and checks
-    every number of every field, scored or not, and would take several times as long). A file without an
+    fields they read, so the cost is that of parsing (``synloc_exp.data.load_annotations`` checks every
+    field, scored or not, and would refuse a file for a field no requested metric reads). A file without an
     ``annotations`` field (a split published without ground truth) is refused for ``scoring``, naming the
     server that scores it, and read as having no people otherwise (its images for a submission's ids).
     """
@@ -89,7 +91,9 @@ def load_gt(gt, *, scoring: bool = True) -> GroundTruth:
         source = os.fspath(gt)
         if not os.path.isfile(source):
             raise FileNotFoundError(f"annotation file not found: {source}")
-        data = read_json(source)
+        # A split this process has already loaded (its dataset) is not parsed again.
+        table = cached_annotation_table(source)
+        data = read_json(source) if table is None else table.to_coco()
     elif isinstance(gt, Mapping):
         data, source = gt, "<ground truth>"
     else:

@@ -24,8 +24,9 @@ from synloc_exp.training.trainer import trainer_config
 # on the command line included (`+trainer.limit_train_batches=1`), changes the key.
 NOT_RESULT = {
     # the model node of a training stage (`detector`, `pose`): inference settings (read by detect /
-    # localize instead), throughput knobs, the preset's label; ``epochs_by_domain`` is seen through ``epochs``
-    "model": ("name", "inference", "data.num_workers", "data.val_batch_size", "epochs_by_domain"),
+    # localize instead), throughput knobs (the pose crop cache is the same for any ``cache_workers``), the preset's
+    # label; ``epochs_by_domain`` is seen through ``epochs``
+    "model": ("name", "inference", "data.num_workers", "data.cache_workers", "data.val_batch_size", "epochs_by_domain"),
     # the effective Trainer node of a training stage (top-level `trainer` with the model's overrides on top)
     "trainer": ("accelerator", "log_every_n_steps", "enable_model_summary", "enable_progress_bar"),
     # the `pipeline` node of the localize stage: how fast results come, not what they are
@@ -39,8 +40,9 @@ DATA_READING = ("scale",)
 # localize 2: predictions in the annotation files' pixels (they were the frames'); train_detector 3: an anchor
 # claimed by two boxes stays a positive of the one it overlaps most (the assigner's ultralytics rule);
 # train_detector 4, train_pose 3: the stage keeps a weights-only export (weights.pt) and training.json, its
-# resume checkpoints only while unfinished.
-STAGE_FORMAT = {"train_detector": 4, "train_pose": 3, "detect": 1, "localize": 2}
+# resume checkpoints only while unfinished; detect 2, localize 3: both networks run with their BatchNorms folded
+# into the convolutions (float rounding), the SAHI arm's full-frame pass in the windows' forward passes.
+STAGE_FORMAT = {"train_detector": 4, "train_pose": 3, "detect": 2, "localize": 3}
 
 
 def plain(node) -> Any:
@@ -116,11 +118,28 @@ def _data(cfg: DictConfig) -> dict:
     return {key: plain(cfg.data[key]) for key in DATA_READING if key in cfg.data}
 
 
+def _detector_data(node: dict) -> None:
+    """Drop from the detector node the data settings its training does not read: ``pixels`` when "cache" (the
+    default; "frames" leaves ``jpeg_quality`` unread instead), the zoom when off or the domain is not ``full``.
+    They came after the keys, and so every key of a config that leaves them at their defaults stayed as it was."""
+    data = node.get("data")
+    if not isinstance(data, dict):
+        return
+    frames = data.get("pixels", "cache") != "cache"
+    data.pop("jpeg_quality" if frames else "pixels", None)
+    zoom = data.get("zoom_prob", 0.0)
+    if not (isinstance(zoom, int | float) and zoom > 0 and node.get("train_domain") == "full"):
+        data.pop("zoom_prob", None)
+        data.pop("zoom_range", None)
+
+
 def model_spec(cfg: DictConfig, model: str, fingerprints: Mapping[str, str]) -> dict:
     """The training stage of ``model`` (``detector`` or ``pose``): its node, the Trainer it runs under, the data
     settings and fingerprints, the seed, and the SAHI grid when the detector trains on crops."""
     node = without(cfg[model], NOT_RESULT["model"])
     node.pop("trainer", None)
+    if model == "detector":
+        _detector_data(node)
     start = node.get("init_checkpoint")
     if start is not None and Path(str(start)).is_file():
         # The starting weights count by content: a moved checkout keeps the key, another file changes it. (A

@@ -18,6 +18,7 @@ from synloc_exp.evaluation import (
     plot_geometric_consistency,
     submission_server,
 )
+from synloc_exp.evaluation.inputs import load_gt
 from synloc_exp.io import read_json, write_json
 from synloc_exp.reporting.figures import keypoint_figure, pr_curve_figure, strategy_comparison
 
@@ -26,8 +27,9 @@ log = logging.getLogger(__name__)
 
 def pr_curve(gt_path: Path, results: list[dict], tau: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(recall, precision, score) along the score order, from the metric's own matching at LocSim 0.5."""
-    matched_results, _ = match_locsim(gt_path, results, tau=tau, locsim_threshold=0.5)
-    num_gt = len(read_json(gt_path)["annotations"])
+    gt = load_gt(gt_path)
+    matched_results, _ = match_locsim(gt, results, tau=tau, locsim_threshold=0.5)
+    num_gt = len(gt.data["annotations"])
     scores = np.array([r["score"] for r in results], dtype=np.float64)
     hit = np.zeros(len(results), dtype=bool)
     hit[matched_results] = True

@@ -12,6 +12,7 @@ from pathlib import Path
 import lightning as L
 from torch.utils.data import DataLoader
 
+from synloc_exp.data import SynLocDataset
 from synloc_exp.training.detector.window_cache import WindowCacheSettings, build_window_cache
 from synloc_exp.training.detector.windows import WindowDataset, collate
 from synloc_exp.training.sampling import pins_memory, train_loader
@@ -30,8 +31,14 @@ class DetectorDataModule(L.LightningDataModule):
         train_split, val_split, test_split: split names.
         batch_size, val_batch_size, num_workers: loader settings.
         min_visible_fraction, min_size: the visible-fraction rule (module docstring).
-        jpeg_quality: cache encoding quality.
+        jpeg_quality: cache encoding quality (``pixels="cache"``).
+        pixels: "cache" (the samples cut once into JPEGs) or "frames" (cut from the decoded frames in the loader
+            workers: no crop cache, the pixels inference sees; :mod:`~synloc_exp.training.detector.window_cache`).
         flip_prob, scale_range, hsv_gains, mosaic_prob: training augmentations (``WindowDataset``).
+        zoom_prob, zoom_range: the zoom augmentation of the ``full`` domain (``WindowDataset``): with
+            probability ``zoom_prob`` a training frame is seen at a zoom drawn in ``zoom_range`` times its
+            fit-to-input scale (1: the whole frame; frame side / input side: native pixels, as a SAHI tile
+            shows them). Needs ``pixels="frames"``; no effect on ``sahi_crops``, whose crops are native pixels.
         scale, images_root, annotation_files: ``SynLocDataset``'s, for frames at another resolution or in
             another folder, or annotation files of other names.
         val_max_frames: validate on at most that many val frames, evenly strided (a fixed subset: at paper
@@ -62,6 +69,9 @@ class DetectorDataModule(L.LightningDataModule):
         scale_range: Sequence[float] = (0.75, 1.25),
         hsv_gains: Sequence[float] = (0.015, 0.5, 0.3),
         mosaic_prob: float = 0.0,
+        pixels: str = "cache",
+        zoom_prob: float = 0.0,
+        zoom_range: Sequence[float] = (1.0, 1.0),
         scale: float = 1.0,
         images_root: str | os.PathLike | None = None,
         annotation_files: Mapping[str, str] | None = None,
@@ -71,6 +81,11 @@ class DetectorDataModule(L.LightningDataModule):
         super().__init__()
         if input_size % 32:
             raise ValueError(f"detector input_size must be a multiple of 32, got {input_size}")
+        if float(zoom_prob) > 0 and pixels != "frames":
+            raise ValueError(
+                f"detector zoom_prob={zoom_prob}: the zoom cuts the frames' native pixels, so pixels must be "
+                f"'frames' (detector.data.pixels), got {pixels!r}"
+            )
         self.data_root = Path(data_root)
         self.cache_dir = Path(cache_dir)
         self.train_domain = train_domain
@@ -84,6 +99,7 @@ class DetectorDataModule(L.LightningDataModule):
             float(min_size),
             int(jpeg_quality),
             float(scale),
+            pixels=pixels,
         )
         self.val_max_frames = None if val_max_frames is None else int(val_max_frames)
         self.splits = {"train": train_split, "val": val_split, "test": test_split}
@@ -99,6 +115,8 @@ class DetectorDataModule(L.LightningDataModule):
             "hsv_gains": tuple(hsv_gains),
             "mosaic_prob": mosaic_prob,
         }
+        # The zoom acts on whole frames only: crops are native pixels already.
+        self.zoom = {"zoom_prob": float(zoom_prob) if train_domain == "full" else 0.0, "zoom_range": tuple(zoom_range)}
         self.datasets: dict[str, WindowDataset] = {}
 
     def cache_folder(self, stage: str) -> Path:
@@ -111,15 +129,30 @@ class DetectorDataModule(L.LightningDataModule):
             self.data_root, self.splits[stage], self.cache_dir, settings, self.images_root, self.annotation_files
         )
 
+    def frame_source(self, stage: str) -> SynLocDataset | None:
+        """The split the loader workers decode the frames of (``pixels="frames"``), else None."""
+        if self.cache_settings.pixels != "frames":
+            return None
+        return SynLocDataset(
+            self.data_root,
+            self.splits[stage],
+            scale=self.cache_settings.scale,
+            images_root=self.images_root,
+            annotation_files=self.annotation_files,
+        )
+
     def dataset(self, stage: str) -> WindowDataset:
         if stage not in self.datasets:
+            train = stage == "train"
             self.datasets[stage] = WindowDataset(
                 self.cache_folder(stage),
                 self.input_size,
-                train=stage == "train",
+                train=train,
                 min_visible_fraction=self.cache_settings.min_visible_fraction,
                 min_size=self.cache_settings.min_size,
+                frame_source=self.frame_source(stage),
                 **self.augment,
+                **(self.zoom if train else {}),
             )
         return self.datasets[stage]
 

@@ -1,4 +1,4 @@
-"""The detector's training samples: whole frames or fixed SAHI-grid crops, cut once into an on-disk cache.
+"""The detector's training samples: whole frames or fixed SAHI-grid crops, listed once in an on-disk index.
 
 Two training domains (``train_domain``):
 
@@ -6,10 +6,19 @@ Two training domains (``train_domain``):
 - ``sahi_crops``: every frame is cut into the fixed SAHI grid (:func:`synloc_exp.tiling.sahi_grid`) and each
   window is one sample (the paper's B1/A1 detector, trained on the crops it sees at inference).
 
-Both go through the same cache: each sample's pixels are cut from the frame, resized to fit ``input_size``
-(the function inference uses), encoded once as JPEG, and listed with their boxes in ``index.json``. The
-cache folder is keyed by the dataset fingerprint and every setting that changes its content, so a training
-epoch decodes one small JPEG per sample and never a full frame.
+Where a sample's pixels come from (``pixels``):
+
+- ``cache``: cut from the frame, resized to fit ``input_size`` (the function inference uses), encoded once as
+  JPEG under ``images/`` and listed with their boxes in ``index.json``, so a training epoch decodes one small
+  JPEG per sample and never a full frame;
+- ``frames``: the folder holds ``index.json`` only, built from the annotations without decoding a frame; each
+  item names its frame file, which the loader worker decodes to cut and resize the window itself
+  (:class:`~synloc_exp.training.detector.windows.WindowDataset`). At paper scale this saves a 200-320 GB
+  cache and the hours it takes to cut, and the samples are the very pixels inference feeds the network
+  (no JPEG re-encoding); it is also the only mode that keeps a frame's native pixels, which the zoom
+  augmentation of whole frames needs.
+
+The folder is keyed by the dataset fingerprint and every setting that changes its content.
 
 Boxes cut by a window edge (the visible-fraction rule, :func:`clip_to_window`): a person is kept with the
 box clipped to the window when at least ``min_visible_fraction`` of the box area lies inside it and the
@@ -36,7 +45,7 @@ import cv2
 import numpy as np
 from filelock import FileLock
 
-from synloc_exp.boxes import resize_to_fit, xywh_to_xyxy
+from synloc_exp.boxes import fit_scale, resize_to_fit, xywh_to_xyxy
 from synloc_exp.data import SynLocDataset, dataset_fingerprint
 from synloc_exp.io import config_hash, write_json
 from synloc_exp.tiling import sahi_grid
@@ -44,6 +53,7 @@ from synloc_exp.tiling import sahi_grid
 log = logging.getLogger(__name__)
 
 DOMAINS = ("full", "sahi_crops")
+PIXELS = ("cache", "frames")
 CACHE_VERSION = 1
 INDEX_FILE = "index.json"
 
@@ -90,8 +100,9 @@ def frame_windows(width: int, height: int, domain: str, slice_size: int, overlap
 @dataclass(frozen=True)
 class WindowCacheSettings:
     """What the cut samples of a split depend on besides its files: the domain, the detector input side, the
-    SAHI grid in frame pixels (``sahi_crops`` only), the visible-fraction rule, the JPEG quality, the frames'
-    pixel scale and, for a fixed subset (a paper-scale validation split), ``max_frames`` evenly strided."""
+    SAHI grid in frame pixels (``sahi_crops`` only), the visible-fraction rule, the JPEG quality (``cache``
+    only), the frames' pixel scale, for a fixed subset (a paper-scale validation split) ``max_frames`` evenly
+    strided, and where the pixels come from (``pixels``, module docstring)."""
 
     domain: str = "sahi_crops"
     input_size: int = 320
@@ -102,15 +113,19 @@ class WindowCacheSettings:
     jpeg_quality: int = 95
     scale: float = 1.0
     max_frames: int | None = None
+    pixels: str = "cache"
 
     def __post_init__(self):
         if self.domain not in DOMAINS:
             raise ValueError(f"detector train_domain must be one of {DOMAINS}, got {self.domain!r}")
+        if self.pixels not in PIXELS:
+            raise ValueError(f"detector data pixels must be one of {PIXELS}, got {self.pixels!r}")
 
 
 def cache_key(fingerprint: str, settings: WindowCacheSettings) -> dict[str, Any]:
     """Everything that changes a cache's content (the slice and overlap only matter for crops; ``max_frames``
-    only when set)."""
+    only when set; ``pixels`` only when ``frames``, which encodes nothing, so the JPEG quality leaves it out:
+    every key of a ``cache`` folder is the one it had before ``pixels`` existed)."""
     c = settings
     key: dict[str, Any] = {
         "version": CACHE_VERSION,
@@ -120,8 +135,11 @@ def cache_key(fingerprint: str, settings: WindowCacheSettings) -> dict[str, Any]
         "input_size": int(c.input_size),
         "min_visible_fraction": float(c.min_visible_fraction),
         "min_size": float(c.min_size),
-        "jpeg_quality": int(c.jpeg_quality),
     }
+    if c.pixels == "cache":
+        key["jpeg_quality"] = int(c.jpeg_quality)
+    else:
+        key["pixels"] = c.pixels
     if c.domain == "sahi_crops":
         key.update(slice_size=int(c.slice_size), overlap=float(c.overlap))
     if c.max_frames is not None:
@@ -145,10 +163,17 @@ def build_window_cache(
     images_root: str | os.PathLike | None = None,
     annotation_files: Mapping[str, str] | None = None,
 ) -> Path:
-    """Cut (or reuse) the cache of one split; returns its folder (``index.json`` + ``images/``).
+    """Cut (or reuse) the cache of one split; returns its folder (``index.json``, and ``images/`` when
+    ``settings.pixels`` is ``cache``).
 
     ``images_root`` and ``annotation_files`` are ``SynLocDataset``'s (frames in another folder than the
     annotations, annotation files of other names); the frames' pixel scale is ``settings.scale``.
+
+    Each item of ``index.json`` lists one sample: its window of the frame, the resize factors ``scale``
+    (sx, sy) from window to sample pixels, the kept boxes and ignore regions in window pixels, the frame's id
+    and file (``frame_file``, relative to the split's image folder) and, in ``cache`` mode, the sample's JPEG
+    (``file``). In ``frames`` mode an item has instead the frame's position in the split (``frame_index``), by
+    which the loader reads it (``SynLocDataset.read_image``).
 
     The folder is ``<cache_dir>/detector/<split>-<domain>-<hash of cache_key>``. Building happens under a
     file lock in a temporary sibling folder renamed into place at the end, so concurrent runs build it once
@@ -169,28 +194,33 @@ def build_window_cache(
         ).require_ground_truth("train or evaluate the detector on")
         tmp = folder.with_name(folder.name + f".tmp{os.getpid()}")
         shutil.rmtree(tmp, ignore_errors=True)
-        (tmp / "images").mkdir(parents=True)
+        cached = c.pixels == "cache"
+        (tmp / "images" if cached else tmp).mkdir(parents=True)
         items = []
         for index in strided_frames(len(dataset), c.max_frames):
-            frame = dataset[index]
+            # Only "cache" reads the pixels here; "frames" lists the windows from the annotations alone.
+            frame = dataset[index] if cached else dataset.meta(index)
             anns = frame["annotations"]
             boxes = xywh_to_xyxy([a["bbox"] for a in anns]) if anns else np.zeros((0, 4))
             ann_ids = [a["id"] for a in anns]
             windows = frame_windows(frame["width"], frame["height"], c.domain, c.slice_size, c.overlap)
             for w_index, window in enumerate(windows):
                 x1, y1, x2, y2 = (int(v) for v in window)
-                pixels, (sx, sy) = resize_to_fit(frame["image"][y1:y2, x1:x2], c.input_size)
                 kept, kept_index, ignored = clip_to_window(boxes, window, c.min_visible_fraction, c.min_size)
-                name = f"{len(items):07d}.jpg"
-                ok, data = cv2.imencode(
-                    ".jpg", cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(c.jpeg_quality)]
-                )
-                if not ok:
-                    raise RuntimeError(f"cannot encode crop {name} of {dataset.image_path(index)}")
-                (tmp / "images" / name).write_bytes(data.tobytes())
-                items.append(
+                item: dict[str, Any] = {}
+                if cached:
+                    pixels, (sx, sy) = resize_to_fit(frame["image"][y1:y2, x1:x2], c.input_size)
+                    item["file"] = name = f"{len(items):07d}.jpg"
+                    ok, data = cv2.imencode(
+                        ".jpg", cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(c.jpeg_quality)]
+                    )
+                    if not ok:
+                        raise RuntimeError(f"cannot encode crop {name} of {dataset.image_path(index)}")
+                    (tmp / "images" / name).write_bytes(data.tobytes())
+                else:
+                    sx, sy = fit_scale(x2 - x1, y2 - y1, c.input_size)[:2]
+                item.update(
                     {
-                        "file": name,
                         "image_id": len(items) + 1,
                         "frame_id": frame["image_id"],
                         "frame_file": frame["file_name"],
@@ -204,6 +234,9 @@ def build_window_cache(
                         "ignore": ignored.round(3).tolist(),
                     }
                 )
+                if not cached:
+                    item["frame_index"] = index
+                items.append(item)
         write_json(tmp / INDEX_FILE, {"key": key, "split": split, "data_root": str(data_root), "items": items})
         shutil.rmtree(folder, ignore_errors=True)
         os.replace(tmp, folder)

@@ -6,16 +6,21 @@ The cache cuts every person once from its frame, with a margin around the padded
 shift and rotation augmentations, at a fixed size, and stores the crops as JPEG bytes in one file beside an
 index (``.npz``) of the geometry, keypoints, world positions and cameras. A training epoch reads only the
 small crops; it never decodes a full frame. The cache key is the split's dataset fingerprint plus the crop
-settings, so changed data or settings build a new cache and an interrupted build leaves nothing behind.
+settings, so changed data or settings build a new cache. A build cuts fixed shards of frames, in a pool of
+processes where asked, each shard written atomically on its own: a killed build resumes from its finished
+shards, and the shards are joined in frame order, so the cache's bytes do not depend on the number of workers.
 """
 
 from __future__ import annotations
 
 import logging
+import multiprocessing
 import os
 import shutil
-import tempfile
-from collections.abc import Mapping, Sequence
+import time
+import zipfile
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,16 +31,49 @@ import numpy as np
 import torch
 from filelock import FileLock
 from torch.utils.data import Dataset
+from tqdm import tqdm
 
 from synloc_exp.boxes import apply_affine, box_to_center_scale, compose_affine, invert_affine, warp_matrices
 from synloc_exp.data import SynLocDataset, dataset_fingerprint
-from synloc_exp.io import config_hash, read_json, write_json
+from synloc_exp.io import atomic_write, config_hash, read_json, write_json
 from synloc_exp.training.sampling import pins_memory, train_loader
 
 log = logging.getLogger(__name__)
 
 CACHE_VERSION = 1
 NUM_KEYPOINTS = 2
+# Frames a build cuts as one unit: one task of the pool, one pair of files that a resumed build reuses. Fixed
+# rather than derived from the worker count, so the shards, and the cache joined from them, are the same for
+# any pool.
+SHARD_FRAMES = 256
+# The most cutting processes ``cache_worker_count(None)`` gives, as loader_workers caps the loader's: each one
+# holds its own copy of the split's annotations.
+MAX_CACHE_WORKERS = 8
+# The index's members, in file order: one row per crop, then one row per frame.
+CROP_FIELDS = (
+    "ann_id",
+    "image_id",
+    "bbox",
+    "area",
+    "keypoints",
+    "position_on_pitch",
+    "center",
+    "scale",
+    "cache_from_frame",
+    "offset",
+    "length",
+)
+IMAGE_FIELDS = (
+    "image_id_list",
+    "image_width",
+    "image_height",
+    "image_camera_matrix",
+    "image_dist_poly",
+    "image_undist_poly",
+    "image_file_name",
+)
+# np.savez stamps each member with the time of writing; a fixed stamp makes equal arrays equal bytes.
+ZIP_DATE_TIME = (1980, 1, 1, 0, 0, 0)
 
 
 # The crop cache
@@ -71,6 +109,32 @@ class CropSettings:
     def cache_size(self) -> tuple[int, int]:
         w, h = self.input_size
         return (round(w * self.margin * self.density), round(h * self.margin * self.density))
+
+
+@dataclass(frozen=True)
+class SplitSource:
+    """The arguments that open a split as a :class:`~synloc_exp.data.SynLocDataset`: what a cutting process
+    is sent instead of the dataset, so that it loads the annotations once itself."""
+
+    root: str
+    split: str
+    scale: float = 1.0
+    images_root: str | None = None
+    annotation_files: dict[str, str] | None = None
+
+    @classmethod
+    def of(cls, dataset: SynLocDataset) -> SplitSource:
+        files = {dataset.split: dataset.ann_file.name}
+        return cls(str(dataset.root), dataset.split, dataset.scale, str(dataset.images_root), files)
+
+    def open(self) -> SynLocDataset:
+        return SynLocDataset(
+            self.root,
+            self.split,
+            scale=self.scale,
+            images_root=self.images_root,
+            annotation_files=self.annotation_files,
+        )
 
 
 @dataclass
@@ -133,29 +197,50 @@ def cache_key(fingerprint: str, settings: CropSettings, scale: float = 1.0) -> s
     )
 
 
-def build_crop_cache(dataset, cache_root: str | os.PathLike, fingerprint: str, settings: CropSettings) -> CropCache:
+def cache_worker_count(requested: int | None) -> int:
+    """The processes that cut a cache: ``requested``, or for None the cores this process may run on, at most
+    :data:`MAX_CACHE_WORKERS`. 0 and 1 cut in this process."""
+    if requested is None:
+        try:
+            cores = len(os.sched_getaffinity(0))
+        except AttributeError:  # no affinity masks (macOS, Windows)
+            cores = os.cpu_count() or 1
+        return min(cores, MAX_CACHE_WORKERS)
+    if isinstance(requested, bool) or not isinstance(requested, int) or requested < 0:
+        raise ValueError(
+            f"pose crop cache: field 'cache_workers': expected a non-negative int or null, got {requested!r}"
+        )
+    return requested
+
+
+def build_crop_cache(
+    dataset: SynLocDataset,
+    cache_root: str | os.PathLike,
+    fingerprint: str,
+    settings: CropSettings,
+    workers: int | None = 0,
+    progress: bool | None = None,
+) -> CropCache:
     """Cut (once) or open the crop cache of a :class:`~synloc_exp.data.SynLocDataset` split.
 
-    The cache lives in ``cache_root/pose_crops/<split>-<key>``; concurrent builders wait on a file lock and
-    a build writes into a temporary folder renamed into place only when complete.
+    The cache lives in ``cache_root/pose_crops/<split>-<key>``; concurrent builders wait on a file lock. A
+    build cuts shards of :data:`SHARD_FRAMES` frames into ``.<split>-<key>.build/``, each written atomically,
+    in ``workers`` processes (:func:`cache_worker_count`; 0 or 1: in this one). A killed build leaves its finished
+    shards there and the next build cuts only the others. The shards are joined in frame order into a folder
+    renamed into place when complete, so the cache's bytes are the same whatever the number of workers.
+    ``progress``: a bar over the frames on stderr (None: on a terminal, while this module logs at INFO).
+    The workers are spawned: a script that asks for them needs the ``if __name__ == "__main__":`` guard.
     """
+    workers = cache_worker_count(workers)
     root = Path(cache_root) / "pose_crops"
     path = root / f"{dataset.split}-{cache_key(fingerprint, settings, dataset.scale)}"
+    build = root / f".{path.name}.build"
     root.mkdir(parents=True, exist_ok=True)
     with FileLock(str(path) + ".lock"):
         if not (path / "index.npz").is_file():
-            tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=root))
-            tmp.chmod(0o755)  # mkdtemp makes it private; the cache is shared by every run of the user
-            try:
-                _cut_crops(dataset, tmp, settings)
-                write_json(tmp / "meta.json", {"fingerprint": fingerprint, "settings": asdict(settings)})
-                if path.exists():
-                    shutil.rmtree(path)
-                os.replace(tmp, path)
-            except BaseException:
-                shutil.rmtree(tmp, ignore_errors=True)
-                raise
-            log.info("pose crop cache built: %s", path)
+            _build(dataset, path, build, fingerprint, settings, workers, progress)
+        # What a build killed between renaming the cache into place and this removal left behind.
+        shutil.rmtree(build, ignore_errors=True)
     return open_crop_cache(path)
 
 
@@ -168,39 +253,144 @@ def open_crop_cache(path: str | os.PathLike) -> CropCache:
     return CropCache(path, settings, arrays)
 
 
-def _cut_crops(dataset, out: Path, settings: CropSettings) -> None:
+def _build(
+    dataset: SynLocDataset,
+    path: Path,
+    build: Path,
+    fingerprint: str,
+    settings: CropSettings,
+    workers: int,
+    progress: bool | None,
+) -> None:
+    """Cut the shards ``build/shards/`` lacks, join them all into ``build/cache/`` and rename that to ``path``."""
+    started = time.monotonic()
+    shards = [range(start, min(start + SHARD_FRAMES, len(dataset))) for start in range(0, len(dataset), SHARD_FRAMES)]
+    shard_dir = build / "shards"
+    shard_dir.mkdir(parents=True, exist_ok=True)
+    pending = [i for i, frames in enumerate(shards) if _read_shard(shard_dir, i, frames) is None]
+    processes = min(workers, len(pending))
+    _log_plan(dataset, settings, path, len(shards), len(pending), processes)
+    disable = (None if log.isEnabledFor(logging.INFO) else True) if progress is None else not progress
+    bar = tqdm(
+        total=sum(len(shards[i]) for i in pending), desc=f"pose crops {dataset.split}", unit="frame", disable=disable
+    )
+    with bar:
+        _cut_shards(dataset, shard_dir, {i: shards[i] for i in pending}, settings, processes, bar.update)
+    out = build / "cache"
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir()
+    crops, size = _join_shards(shard_dir, shards, out)
+    write_json(out / "meta.json", {"fingerprint": fingerprint, "settings": asdict(settings)})
+    if path.exists():
+        shutil.rmtree(path)
+    os.replace(out, path)
+    log.info(
+        "pose crop cache built: %s (%d crops, %s, %.0f s)", path, crops, _size_text(size), time.monotonic() - started
+    )
+
+
+def _cut_shards(
+    dataset: SynLocDataset,
+    shard_dir: Path,
+    shards: Mapping[int, range],
+    settings: CropSettings,
+    processes: int,
+    done: Callable[[int], Any],
+) -> None:
+    """Cut the shards ``{index: frames}`` in this process (``processes`` <= 1) or in a pool of that many;
+    ``done(frames)`` after each."""
+    if processes <= 1:
+        for shard, frames in shards.items():
+            done(_cut_shard(dataset, shard_dir, shard, frames, settings))
+        return
+    # spawn: the workers start clean whatever this process holds (CUDA, Lightning's threads). An executor rather
+    # than a Pool: a worker that dies (out of memory) fails the build instead of hanging it.
+    pool = ProcessPoolExecutor(
+        processes,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_open_worker_dataset,
+        initargs=(SplitSource.of(dataset),),
+    )
+    with pool:
+        futures = [pool.submit(_cut_shard_task, (shard_dir, i, frames, settings)) for i, frames in shards.items()]
+        try:
+            for future in as_completed(futures):
+                done(future.result())
+        except BaseException:
+            pool.shutdown(cancel_futures=True)  # the shards being cut still finish, for the next build
+            raise
+
+
+def _log_plan(
+    dataset: SynLocDataset, settings: CropSettings, path: Path, shards: int, pending: int, processes: int
+) -> None:
+    """One line before a build: the split, its frames and crops (from the annotations), the crop size, the size
+    on disk estimated from the crops of the first frame with people, and who cuts how many shards."""
+    crops = sum(len(dataset.annotations(i)) for i in range(len(dataset)))
+    sample = next((i for i in range(len(dataset)) if dataset.annotations(i)), None)
+    encoded = [] if sample is None else _cut_frame(dataset.read_image(sample), dataset.annotations(sample), settings)[0]
+    per_crop = sum(map(len, encoded)) / max(len(encoded), 1)
+    w, h = settings.cache_size
+    log.info(
+        "pose crop cache of split %r: %d frames, %d crops of %dx%d px at JPEG quality %d, about %s on disk "
+        "(%.1f kB a crop, measured on the %d crops of frame %s); cutting %d of %d shards (%d frames each) in %s "
+        "into %s",
+        dataset.split,
+        len(dataset),
+        crops,
+        w,
+        h,
+        settings.jpeg_quality,
+        _size_text(crops * per_crop),
+        per_crop / 1e3,
+        len(encoded),
+        sample,
+        pending,
+        shards,
+        SHARD_FRAMES,
+        f"{processes} worker processes" if processes > 1 else "this process",
+        path,
+    )
+
+
+def _size_text(size: float) -> str:
+    return f"{size / 1e9:.2f} GB" if size >= 1e9 else f"{size / 1e6:.1f} MB"
+
+
+def _cut_frame(
+    frame: np.ndarray, anns: Sequence[Mapping[str, Any]], settings: CropSettings
+) -> tuple[list[bytes], np.ndarray, np.ndarray, np.ndarray]:
+    """The JPEG bytes of each person's crop of ``frame`` (H, W, 3) uint8 RGB, with its centre (N, 2), scale
+    (N, 2) and frame -> cache affine (N, 2, 3)."""
     cache_w, cache_h = settings.cache_size
-    rows: dict[str, list] = {
-        k: []
-        for k in (
-            "ann_id",
-            "image_id",
-            "bbox",
-            "area",
-            "keypoints",
-            "position_on_pitch",
-            "center",
-            "scale",
-            "cache_from_frame",
-            "offset",
-            "length",
+    boxes = np.array([a["bbox"] for a in anns], dtype=np.float64)
+    center, scale = box_to_center_scale(boxes, settings.aspect, settings.padding)
+    matrices = warp_matrices(center, scale * settings.margin, (cache_w, cache_h))
+    encoded = []
+    for ann, m in zip(anns, matrices, strict=True):
+        crop = cv2.warpAffine(frame, m, (cache_w, cache_h), flags=cv2.INTER_LINEAR)
+        ok, data = cv2.imencode(
+            ".jpg", cv2.cvtColor(crop, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, settings.jpeg_quality]
         )
-    }
-    images: dict[str, list] = {
-        k: []
-        for k in (
-            "image_id_list",
-            "image_width",
-            "image_height",
-            "image_camera_matrix",
-            "image_dist_poly",
-            "image_undist_poly",
-            "image_file_name",
-        )
-    }
+        if not ok:
+            raise RuntimeError(f"could not encode the crop of annotation {ann['id']}")
+        encoded.append(data.tobytes())
+    return encoded, center, scale, matrices
+
+
+def _shard_paths(shard_dir: Path, shard: int) -> tuple[Path, Path]:
+    """The shard's index (``.npz``, written last: its presence marks the shard done) and its JPEG bytes."""
+    return shard_dir / f"{shard:05d}.npz", shard_dir / f"{shard:05d}.bin"
+
+
+def _cut_shard(dataset: SynLocDataset, shard_dir: Path, shard: int, frames: range, settings: CropSettings) -> int:
+    """Cut the crops of ``frames`` into the files of ``shard``; returns the number of frames."""
+    rows: dict[str, list] = {k: [] for k in CROP_FIELDS}
+    images: dict[str, list] = {k: [] for k in IMAGE_FIELDS}
+    index_path, blob_path = _shard_paths(shard_dir, shard)
     offset = 0
-    with open(out / "crops.bin", "wb") as blob:
-        for index in range(len(dataset)):
+    with atomic_write(blob_path, "wb") as blob:
+        for index in frames:
             meta = dataset.meta(index)
             images["image_id_list"].append(meta["image_id"])
             images["image_width"].append(meta["width"])
@@ -212,18 +402,8 @@ def _cut_crops(dataset, out: Path, settings: CropSettings) -> None:
             anns = meta["annotations"]
             if not anns:
                 continue
-            frame = dataset.read_image(index)
-            boxes = np.array([a["bbox"] for a in anns], dtype=np.float64)
-            center, scale = box_to_center_scale(boxes, settings.aspect, settings.padding)
-            matrices = warp_matrices(center, scale * settings.margin, (cache_w, cache_h))
-            for ann, c, s, m in zip(anns, center, scale, matrices, strict=True):
-                crop = cv2.warpAffine(frame, m, (cache_w, cache_h), flags=cv2.INTER_LINEAR)
-                ok, encoded = cv2.imencode(
-                    ".jpg", cv2.cvtColor(crop, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, settings.jpeg_quality]
-                )
-                if not ok:
-                    raise RuntimeError(f"could not encode the crop of annotation {ann['id']}")
-                data = encoded.tobytes()
+            encoded, center, scale, matrices = _cut_frame(dataset.read_image(index), anns, settings)
+            for ann, data, c, s, m in zip(anns, encoded, center, scale, matrices, strict=True):
                 blob.write(data)
                 rows["offset"].append(offset)
                 rows["length"].append(len(data))
@@ -237,7 +417,66 @@ def _cut_crops(dataset, out: Path, settings: CropSettings) -> None:
                 rows["center"].append(c)
                 rows["scale"].append(s)
                 rows["cache_from_frame"].append(m)
-    arrays = {
+    span = np.array([frames.start, frames.stop], dtype=np.int64)
+    _save_npz(index_path, {**_index_arrays(rows, images), "frames": span})
+    return len(frames)
+
+
+# The dataset of a cutting process, opened once by the pool's initializer.
+_worker: dict[str, SynLocDataset] = {}
+
+
+def _open_worker_dataset(source: SplitSource) -> None:
+    cv2.setNumThreads(1)  # the pool is the parallelism; a crop's pixels do not depend on the thread count
+    _worker["dataset"] = source.open()
+
+
+def _cut_shard_task(task: tuple[Path, int, range, CropSettings]) -> int:
+    return _cut_shard(_worker["dataset"], *task)
+
+
+def _read_shard(shard_dir: Path, shard: int, frames: range) -> dict[str, np.ndarray] | None:
+    """The index arrays of a finished shard of ``frames``; None when it is missing, truncated or of other frames
+    (reading every member checks its CRC; the JPEG file must hold exactly the bytes the index counts)."""
+    index_path, blob_path = _shard_paths(shard_dir, shard)
+    try:
+        with np.load(index_path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+        span, lengths = arrays.pop("frames"), arrays["length"]
+        complete = blob_path.stat().st_size == int(lengths.sum())
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
+    return arrays if complete and span.tolist() == [frames.start, frames.stop] else None
+
+
+def _join_shards(shard_dir: Path, shards: Sequence[range], out: Path) -> tuple[int, int]:
+    """Concatenate the shards in order into ``out/crops.bin`` and ``out/index.npz`` (offsets shifted by the
+    bytes before each shard); returns the number of crops and the bytes of ``crops.bin``."""
+    parts, offset = [], 0
+    with atomic_write(out / "crops.bin", "wb") as blob:
+        for shard, frames in enumerate(shards):
+            arrays = _read_shard(shard_dir, shard, frames)
+            if arrays is None:
+                raise RuntimeError(
+                    f"{_shard_paths(shard_dir, shard)[0]}: shard {shard} (frames {frames.start} to {frames.stop - 1}) "
+                    "is missing or incomplete after it was cut; is another process writing this build folder?"
+                )
+            with open(_shard_paths(shard_dir, shard)[1], "rb") as part:
+                shutil.copyfileobj(part, blob, 1 << 20)
+            arrays["offset"] = arrays["offset"] + offset
+            offset += int(arrays["length"].sum())
+            parts.append(arrays)
+    if parts:
+        index = {k: np.concatenate([p[k] for p in parts]) for k in CROP_FIELDS + IMAGE_FIELDS}
+    else:
+        index = _index_arrays({k: [] for k in CROP_FIELDS}, {k: [] for k in IMAGE_FIELDS})
+    _save_npz(out / "index.npz", index)
+    return len(index["ann_id"]), offset
+
+
+def _index_arrays(rows: Mapping[str, list], images: Mapping[str, list]) -> dict[str, np.ndarray]:
+    """The index members from per-crop ``rows`` and per-frame ``images`` lists, in file order."""
+    return {
         "ann_id": np.asarray(rows["ann_id"], dtype=np.int64),
         "image_id": np.asarray(rows["image_id"], dtype=np.int64),
         "bbox": np.asarray(rows["bbox"], dtype=np.float64).reshape(-1, 4),
@@ -257,7 +496,15 @@ def _cut_crops(dataset, out: Path, settings: CropSettings) -> None:
         "image_undist_poly": np.asarray(images["image_undist_poly"], dtype=np.float64),
         "image_file_name": np.asarray(images["image_file_name"], dtype=str),
     }
-    np.savez(out / "index.npz", **arrays)
+
+
+def _save_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
+    """``np.savez`` (uncompressed members ``<key>.npy``), written atomically with fixed member timestamps."""
+    with atomic_write(path, "wb") as handle, zipfile.ZipFile(handle, "w", zipfile.ZIP_STORED) as archive:
+        for key, value in arrays.items():
+            member = zipfile.ZipInfo(f"{key}.npy", date_time=ZIP_DATE_TIME)
+            with archive.open(member, "w", force_zip64=True) as stream:
+                np.lib.format.write_array(stream, np.asanyarray(value), allow_pickle=False)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -397,6 +644,8 @@ class PoseDataModule(L.LightningDataModule):
         train_split, val_split, test_split: split names (``None`` skips one).
         scale, images_root, annotation_files: as :class:`~synloc_exp.data.SynLocDataset` (the full-HD variant).
         input_size, padding, margin, density, jpeg_quality: :class:`CropSettings`.
+        cache_workers: processes that cut a crop cache (:func:`build_crop_cache`; None: from the cores, 0 or 1:
+            in this process). The cache is the same for any count, so it is in no cache or stage key.
         augment: keyword arguments of :class:`AugmentSettings` (``None``: no training augmentation).
         batch_size, val_batch_size, num_workers: loader settings.
         seed: of the training order and augmentations (:mod:`synloc_exp.training.sampling`); None: the run's
@@ -418,6 +667,7 @@ class PoseDataModule(L.LightningDataModule):
         margin: float = 1.6,
         density: float = 1.0,
         jpeg_quality: int = 95,
+        cache_workers: int | None = 0,
         augment: dict[str, Any] | None = None,
         batch_size: int = 64,
         val_batch_size: int | None = None,
@@ -432,6 +682,8 @@ class PoseDataModule(L.LightningDataModule):
         self.images_root = images_root
         self.annotation_files = dict(annotation_files or {})
         self.settings = CropSettings(tuple(input_size), padding, margin, density, jpeg_quality)
+        cache_worker_count(cache_workers)  # a bad value fails here, not when the first cache is cut
+        self.cache_workers = cache_workers
         self.augment = None if augment is None else _augment_settings(augment)
         self.batch_size = batch_size
         self.val_batch_size = val_batch_size or batch_size
@@ -450,7 +702,9 @@ class PoseDataModule(L.LightningDataModule):
                 self.root, split, scale=self.scale, images_root=self.images_root, annotation_files=files
             ).require_ground_truth(f"train or evaluate the pose model ({stage}) on")
             fingerprint = dataset_fingerprint(self.root, split, images_root=self.images_root, annotation_files=files)
-            self.caches[stage] = build_crop_cache(dataset, self.cache_dir, fingerprint, self.settings)
+            self.caches[stage] = build_crop_cache(
+                dataset, self.cache_dir, fingerprint, self.settings, workers=self.cache_workers
+            )
         return self.caches[stage]
 
     def setup(self, stage: str | None = None) -> None:
