@@ -9,9 +9,10 @@ ONLY   ?=
 ARGS   ?=
 DEVKIT ?= /tmp/venv-devkit
 UPSTREAM ?= /tmp/venv-upstream
+SAHI   ?= /tmp/venv-sahi
 
 .DEFAULT_GOAL := help
-.PHONY: help install test test-slow test-release test-upstream test-extras lint format bench ui demo ablations paper-dryrun devkit-venv upstream-venv clean distclean
+.PHONY: help install test test-slow test-release test-upstream test-extras lint format bench ui demo ablations paper-dryrun devkit-venv upstream-venv sahi-venv clean distclean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  %-12s %s\n", $$1, $$2}'
@@ -86,6 +87,13 @@ upstream-venv: $(STAMP) ## a venv with mmpose 1.3.2 and mmdet 3.3.0 (no compiled
 	python3 -m venv $(UPSTREAM)
 	$(UPSTREAM)/bin/pip install --no-deps -r tools/upstream/requirements.txt
 	echo "$(CURDIR)/$(VENV)/lib/python3.11/site-packages" > $(UPSTREAM)/lib/python3.11/site-packages/zz_main.pth
+
+# The .pth lines reach the project venv's packages and, since the editable install's own .pth is not read from an
+# added path, the package's source.
+sahi-venv: $(STAMP) ## a venv with SAHI 0.12.8 (opencv-python, shapely), for make bench's SAHI ratio and pytest -m sahi
+	python3 -m venv $(SAHI)
+	$(SAHI)/bin/pip install --no-deps -r tools/sahi/requirements.txt
+	printf '%s\n' "$(CURDIR)/$(VENV)/lib/python3.11/site-packages" "$(CURDIR)/src" > $(SAHI)/lib/python3.11/site-packages/zz_main.pth
 
 clean: ## remove run outputs and tool caches (keeps data, stage cache and the MLflow database)
 	rm -rf outputs multirun .pytest_cache .ruff_cache .hypothesis .grimp_cache .import_linter_cache

@@ -74,3 +74,27 @@ def test_bad_arguments_raise():
         CSPNeXt(arch="P7")
     with pytest.raises(ValueError, match="out_indices"):
         CSPNeXt(out_indices=(5,))
+
+
+def test_folded_batchnorm_computes_the_conv_bn_silu_it_replaces():
+    """A ConvModule with set BatchNorm statistics: after ``fuse_conv_bn`` one biased conv gives, to float32
+    rounding (~1e-6 relative), what the conv, the normalization and the SiLU computed, written out here."""
+    import torch
+
+    from synloc_exp.models.cspnext import ConvModule, fuse_conv_bn
+
+    torch.manual_seed(0)
+    module = ConvModule(3, 4, 3)
+    bn = module.bn
+    bn.running_mean.copy_(torch.tensor([0.5, -1.0, 2.0, 0.0]))
+    bn.running_var.copy_(torch.tensor([4.0, 0.25, 1.0, 9.0]))
+    bn.weight.data.copy_(torch.tensor([1.0, 2.0, -0.5, 0.3]))
+    bn.bias.data.copy_(torch.tensor([0.1, 0.0, -0.2, 1.0]))
+    x = torch.randn(2, 3, 8, 8)
+    raw = torch.nn.functional.conv2d(x, module.conv.weight, padding=1)
+    normed = (raw - bn.running_mean[:, None, None]) / torch.sqrt(bn.running_var[:, None, None] + bn.eps)
+    expected = torch.nn.functional.silu(normed * bn.weight[:, None, None] + bn.bias[:, None, None])
+    net = fuse_conv_bn(torch.nn.Sequential(module))
+    assert isinstance(module.bn, torch.nn.Identity) and module.conv.bias is not None
+    with torch.no_grad():
+        assert torch.allclose(net(x), expected, rtol=1e-5, atol=1e-5)

@@ -267,13 +267,16 @@ class Localizer:
         coarse = self._detect(images, t.coarse_score) if t.strategy == "baat" else [None] * len(frames)
         windows = [self._windows(t, frame, c) for frame, c in zip(frames, coarse, strict=True)]
         crops = [im[y1:y2, x1:x2] for im, ws in zip(images, windows, strict=True) for x1, y1, x2, y2 in ws]
-        found = self._detect(crops, t.score_threshold)
         if t.full_frame_pass and t.strategy == "sahi":
-            full = self._detect(images, t.score_threshold)
-        elif t.full_frame_pass:
-            full = [(b[s >= t.score_threshold], s[s >= t.score_threshold]) for b, s in coarse]
+            # The whole frames go through the same forward passes as the windows (all are letterboxed alike).
+            found = self._detect(crops + images, t.score_threshold)
+            found, full = found[: len(crops)], found[len(crops) :]
         else:
-            full = [(np.zeros((0, 4)), np.zeros(0))] * len(frames)
+            found = self._detect(crops, t.score_threshold)
+            if t.full_frame_pass:  # BAAT: the coarse pass is the full-frame pass
+                full = [(b[s >= t.score_threshold], s[s >= t.score_threshold]) for b, s in coarse]
+            else:
+                full = [(np.zeros((0, 4)), np.zeros(0))] * len(frames)
         out, k = [], 0
         for ws, (full_boxes, full_scores) in zip(windows, full, strict=True):
             boxes, scores = [np.asarray(full_boxes, dtype=np.float64)], [np.asarray(full_scores, dtype=np.float64)]

@@ -82,6 +82,25 @@ class ConvModule(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.activate(self.bn(self.conv(x)))
 
+    def fuse(self) -> None:
+        """Fold the (eval-mode) BatchNorm into the convolution: one conv with a bias, ``bn`` an identity. For
+        inference only: the folded module no longer trains its norm, and a conv shared with another module
+        (RTMDet's head shares each level's with level 0) becomes this module's own."""
+        if isinstance(self.bn, nn.BatchNorm2d):
+            self.conv = torch.nn.utils.fusion.fuse_conv_bn_eval(self.conv.eval(), self.bn.eval())
+            self.bn = nn.Identity()
+
+
+def fuse_conv_bn(net: nn.Module) -> nn.Module:
+    """``net`` (in eval mode) with every :class:`ConvModule`'s BatchNorm folded into its convolution, in place:
+    the same function up to float rounding (about 1e-6 relative), a fifth less CPU time per forward of the
+    demo detector (measured by helper profiling on the 2-core machine). For networks loaded for inference."""
+    net.eval()
+    for module in net.modules():
+        if isinstance(module, ConvModule):
+            module.fuse()
+    return net
+
 
 class DepthwiseSeparableConvModule(nn.Module):
     """Depthwise kxk ConvModule then pointwise 1x1 ConvModule (both with BN and SiLU)."""

@@ -25,6 +25,7 @@ from synloc_exp.inference.detector import load_detector
 from synloc_exp.inference.localizer import Localizer, TilingSettings
 from synloc_exp.inference.pose import load_pose_net
 from synloc_exp.models.convert_mmpose import load_mmpose_weights
+from synloc_exp.models.cspnext import fuse_conv_bn
 from synloc_exp.models.rtmdet import load_mmdet_weights
 from synloc_exp.models.yolo26 import YOLO26, load_ultralytics_weights
 from synloc_exp.orchestration.specs import training_splits
@@ -152,15 +153,17 @@ def grid_tiling(cfg: DictConfig) -> TilingSettings:
 
 def build_localizer(cfg: DictConfig, detector_checkpoint: Path | None = None, pose_checkpoint: Path | None = None):
     """The :class:`~synloc_exp.inference.localizer.Localizer` of ``cfg.tiling`` / ``cfg.pipeline`` over the
-    given checkpoints (either may be None where the strategy or the position needs no model). On CUDA the pose
-    network's weights are NHWC, as its inputs there (RTMDet keeps NHWC everywhere)."""
+    given checkpoints (either may be None where the strategy or the position needs no model). Both networks run
+    with their BatchNorms folded into the convolutions (:func:`~synloc_exp.models.cspnext.fuse_conv_bn`). On
+    CUDA the pose network's weights are NHWC, as its inputs there (RTMDet keeps NHWC everywhere)."""
     p = cfg.pipeline
-    pose = load_pose_net(pose_checkpoint) if pose_checkpoint is not None else None
+    pose = fuse_conv_bn(load_pose_net(pose_checkpoint)) if pose_checkpoint is not None else None
     if pose is not None and torch.device(p.device).type == "cuda":
         pose = pose.to(memory_format=torch.channels_last)
+    detector = fuse_conv_bn(load_detector(detector_checkpoint)) if detector_checkpoint is not None else None
     return Localizer(
         TilingSettings(**OmegaConf.to_container(cfg.tiling, resolve=True)),
-        detector=load_detector(detector_checkpoint) if detector_checkpoint is not None else None,
+        detector=detector,
         pose=pose,
         detector_input_size=cfg.detector.input_size,
         detector_batch_size=p.detector_batch_size,
