@@ -11,6 +11,7 @@ defaults:
   - tiling: full
   - pipeline: default
   - task: inspect_data
+  - claims: paper
   # After _self_, so that a scale preset overrides the values below; experiments come last of all.
   - _self_
   - scale: demo
@@ -22,6 +23,14 @@ grid:
   overlap: 0.2
 split: val
 tags: {}
+# The paired bootstrap behind the claims' verdicts (an ablation's summary, task=evaluate with task.arms): the
+# frames of `split` resampled with replacement, the same resample for every arm, from their predictions files.
+bootstrap:
+  enabled: true
+  split: test
+  resamples: 1000
+  seed: 0
+  level: 0.95
 
 hydra:
   # The project root joins the search path (absolute, from the package location), so `+sweeps=NAME` finds

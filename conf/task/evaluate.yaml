@@ -21,3 +21,8 @@ consistency_bin_width: 1.0          # metres
 near_field: [7.0, 12.0]             # metres
 box_area_reference_width: 3840      # box AP_S/M/L ranges scaled by (width / this)^2, as in the experiment; null: COCO's
 submission: null                    # path of a Codabench zip to write (results.json + metadata.json)
+# Several arms at once, instead of task.predictions: a sweep folder (outputs/ablations/<date>), or a map of arm
+# names to experiments' output folders, task.arms='{A1: runs/a1, B1: runs/b1}'. The claims (claims=) are judged
+# on a paired bootstrap (bootstrap.*) of bootstrap.split from each folder's predictions_<split>.json at its
+# val-chosen threshold, against task.gt or the annotation file each arm was scored on; writes claims.json/.md.
+arms: null

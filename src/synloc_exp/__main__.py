@@ -13,12 +13,16 @@ import logging
 import os
 import sys
 
-import hydra
-from omegaconf import DictConfig
+from synloc_exp.machine import pin_cpu_kernels
 
-from synloc_exp.orchestration.config import register_resolvers
-from synloc_exp.orchestration.paths import config_dir
-from synloc_exp.orchestration.runner import BAD_INPUT_ERRORS, BAD_INPUT_EXIT_CODE, run_task
+pin_cpu_kernels()  # before anything loads torch: the same CPU kernels on every x86-64 machine (machine.py)
+
+import hydra  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
+
+from synloc_exp.orchestration.config import register_resolvers  # noqa: E402
+from synloc_exp.orchestration.paths import config_dir  # noqa: E402
+from synloc_exp.orchestration.runner import BAD_INPUT_ERRORS, BAD_INPUT_EXIT_CODE, run_task  # noqa: E402
 
 log = logging.getLogger("synloc_exp")
 

@@ -195,6 +195,21 @@ def check_box_inputs(gt, results) -> tuple[GroundTruth, Results]:
     return gt, results
 
 
+def box_cocoeval(gt, results, area_scale: float = 1.0) -> COCOeval:
+    """pycocotools' box evaluation of ``gt`` and ``results`` (see :func:`evaluate_boxes`) after its per-image
+    matching (``evaluate()``: ``evalImgs`` holds every image's matches), before ``accumulate``: the step the
+    paired bootstrap re-accumulates from."""
+    (gt_data, _), (items, source) = check_box_inputs(gt, results)
+    coco_gt = _gt_coco(gt_data)
+    coco_dt = _dt_coco(coco_gt, items, source=source)
+    ev = COCOeval(coco_gt, coco_dt, "bbox")
+    if area_scale != 1.0:
+        ev.params.areaRng = [[lo * area_scale, hi * area_scale] for lo, hi in ev.params.areaRng]
+    with _quiet():
+        ev.evaluate()
+    return ev
+
+
 def evaluate_boxes(gt, results, area_scale: float = 1.0) -> dict[str, float]:
     """The twelve COCO box statistics (pycocotools), keys :data:`BOX_KEYS`, as fractions.
 
@@ -204,14 +219,8 @@ def evaluate_boxes(gt, results, area_scale: float = 1.0) -> dict[str, float]:
     ``(width / 3840) ** 2`` keeps the paper's 4K meaning of small, medium and large on frames of another
     size (at 960 px every athlete is COCO-small otherwise). Only AP/AR_S/M/L depend on it.
     """
-    (gt_data, _), (items, source) = check_box_inputs(gt, results)
-    coco_gt = _gt_coco(gt_data)
-    coco_dt = _dt_coco(coco_gt, items, source=source)
-    ev = COCOeval(coco_gt, coco_dt, "bbox")
-    if area_scale != 1.0:
-        ev.params.areaRng = [[lo * area_scale, hi * area_scale] for lo, hi in ev.params.areaRng]
+    ev = box_cocoeval(gt, results, area_scale)
     with _quiet():
-        ev.evaluate()
         ev.accumulate()
         ev.summarize()
     return {key: float(value) for key, value in zip(BOX_KEYS, ev.stats, strict=True)}

@@ -17,6 +17,7 @@ from synloc_exp.data.format import SynLocFormatError
 from synloc_exp.data.release import ReleaseError
 from synloc_exp.evaluation.inputs import EvaluationInputError
 from synloc_exp.io import atomic_write
+from synloc_exp.machine import machine_tags
 from synloc_exp.orchestration.config import flatten
 from synloc_exp.orchestration.specs import prepare_data
 from synloc_exp.orchestration.tracking import MlflowTracker, NullTracker, git_commit
@@ -69,9 +70,20 @@ def run_tags(cfg: DictConfig) -> dict[str, str]:
         "scale": cfg.get("scale_name", ""),
         "dataset": cfg.data.name,
         "git_commit": git_commit(cfg.paths.root),
+        **machine_tags(),
     }
     tags.update({str(k): str(v) for k, v in (cfg.get("tags") or {}).items()})
     return tags
+
+
+# Config nodes that are no run's parameters: the claims judge a sweep (its summary and parent run), they do not
+# change what a run computes, and they would add ~90 columns to every run.
+UNLOGGED_NODES = ("claims",)
+
+
+def run_params(cfg: DictConfig) -> dict[str, object]:
+    """The resolved config as MLflow params, without :data:`UNLOGGED_NODES` (the artifact keeps them)."""
+    return {k: v for k, v in flatten(cfg).items() if k.split(".", 1)[0] not in UNLOGGED_NODES}
 
 
 def open_tracker(cfg: DictConfig):
@@ -108,7 +120,7 @@ def _run_task(cfg: DictConfig, tracker) -> dict[str, float]:
     seed_all(cfg.seed)
     tracker = tracker or open_tracker(cfg)
     try:
-        tracker.log_params(flatten(cfg))
+        tracker.log_params(run_params(cfg))
         tracker.log_artifact(save_resolved_config(cfg, output_dir))
         prepare_data(cfg)  # every split the task will read, generated or checked before any work
         metrics = fn(cfg, tracker) or {}

@@ -30,6 +30,7 @@ from lightning.fabric.plugins.precision.precision import _PRECISION_INPUT
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import MissingMandatoryValue
 
+from synloc_exp.evaluation.claims import Claim, ClaimError, parse_claims
 from synloc_exp.inference.localizer import POSITIONS, SCORE_MODES, STRATEGIES, TilingSettings
 from synloc_exp.models.rtmpose import STAGE_OF_STRIDE
 from synloc_exp.models.simcc import DECODE_MODES, FLIP_MODES
@@ -37,7 +38,7 @@ from synloc_exp.models.yolo26 import YOLO26, missing_extra_message, ultralytics_
 from synloc_exp.orchestration.specs import needs_detector, needs_pose
 from synloc_exp.orchestration.weights import INIT_KEY, missing_message
 from synloc_exp.tiling import MERGE_METHODS, MERGE_METRICS
-from synloc_exp.training.detector.window_cache import DOMAINS
+from synloc_exp.training.detector.window_cache import DOMAINS, PIXELS
 
 log = logging.getLogger(__name__)
 
@@ -201,6 +202,13 @@ RULES: dict[str, Check] = {
     "detector.inference.max_detections": POSITIVE_INT,
     "detector.init_checkpoint": PATH | NULL,
     "detector.data.val_max_frames": POSITIVE_INT | NULL,
+    "detector.data.pixels": one_of(PIXELS),
+    "detector.data.zoom_prob": PROBABILITY,
+    # Zoom 1 is the whole frame fit to the input (WindowDataset); below 1 is scale_range's business.
+    "detector.data.zoom_range": Check(
+        "a [low, high] pair with 1 <= low <= high",
+        lambda v: isinstance(v, list) and len(v) == 2 and all(map(_is_number, v)) and 1 <= v[0] <= v[1],
+    ),
     # The pose model: RTMPose builds for sides that are multiples of 16 (mmpose ships multiples of 32).
     "pose.input_size": pair(integer(1, multiple_of=16)),
     "pose.sigma": pair(number(0, low_open=True)) | NULL,
@@ -212,6 +220,7 @@ RULES: dict[str, Check] = {
     "pose.inference.decode_beta": number(0, low_open=True),
     "pose.inference.flip_mode": one_of(FLIP_MODES),
     "pose.data.batch_size": POSITIVE_INT,
+    "pose.data.cache_workers": integer(0) | NULL,  # None: from the cores (cache_worker_count)
     "pose.trainer.max_epochs": POSITIVE_INT,
     # Early stopping after that many validation rounds without improvement (build_trainer).
     "pose.early_stopping.patience": POSITIVE_INT | NULL,
@@ -227,6 +236,12 @@ RULES: dict[str, Check] = {
     "data.release.zips": BOOL,
     "data.release.frames": one_of(["full", "half"]),
     "data.release.mini": integer(0),
+    # The paired bootstrap behind the claims' verdicts (BootstrapSettings).
+    "bootstrap.enabled": BOOL,
+    "bootstrap.split": Check("a split name", lambda v: isinstance(v, str) and v != ""),
+    "bootstrap.resamples": POSITIVE_INT,
+    "bootstrap.seed": integer(0),
+    "bootstrap.level": number(0, 1, low_open=True, high_open=True),
 }
 
 # Nodes passed whole as keyword arguments: any other key would fail in the constructor, at run time.
@@ -278,6 +293,45 @@ def config_problems(cfg: DictConfig) -> list[str]:
                 if key not in allowed
             ]
     return problems
+
+
+def claims_source(cfg: DictConfig) -> str:
+    """How messages name the claims: their file (``conf/claims/<choice>.yaml``), else the config key."""
+    choice = OmegaConf.select(cfg, "hydra.runtime.choices.claims", default=None)
+    if choice is None:
+        from hydra.core.hydra_config import HydraConfig
+
+        choice = HydraConfig.get().runtime.choices.get("claims") if HydraConfig.initialized() else None
+    return f"conf/claims/{choice}.yaml" if choice else "config key 'claims'"
+
+
+def config_claims(cfg: DictConfig) -> tuple[Claim, ...]:
+    """The claims of ``cfg.claims``, validated (:func:`~synloc_exp.evaluation.claims.parse_claims`)."""
+    data = cfg.get("claims")
+    return parse_claims(OmegaConf.to_container(data, resolve=True) if data is not None else None, claims_source(cfg))
+
+
+def claims_problems(cfg: DictConfig) -> list[str]:
+    """One line per bad field of the claims (``claims``), naming their file and the claim's id."""
+    try:
+        config_claims(cfg)
+    except ClaimError as err:
+        return err.problems
+    return []
+
+
+def detector_problems(cfg: DictConfig) -> list[str]:
+    """A zoom (``detector.data.zoom_prob`` > 0) without the frames' native pixels to cut it from."""
+    data = OmegaConf.select(cfg, "detector.data", default=None)
+    if not isinstance(data, DictConfig):
+        return []
+    zoom, pixels = data.get("zoom_prob", 0.0), data.get("pixels", "cache")
+    if not _is_number(zoom) or zoom <= 0 or pixels == "frames":
+        return []
+    return [
+        f"config key 'detector.data.pixels': expected 'frames' with detector.data.zoom_prob={zoom} (the zoom cuts "
+        f"the frames' native pixels), got {pixels!r}"
+    ]
 
 
 def _task_name(cfg: DictConfig) -> str | None:
@@ -406,6 +460,10 @@ def validate_config(cfg: DictConfig, overrides: Sequence[str] | None = None) -> 
         problems += override_problems(cfg, overrides or [])
     with contextlib.suppress(Exception):
         problems += protocol_problems(cfg)
+    with contextlib.suppress(Exception):
+        problems += detector_problems(cfg)
+    with contextlib.suppress(Exception):
+        problems += claims_problems(cfg)
     # A value this check reads that cannot be resolved (the tiling, the pipeline, a path) is a line above already.
     with contextlib.suppress(Exception):
         problems += weights_problems(cfg)

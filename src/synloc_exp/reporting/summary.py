@@ -1,9 +1,15 @@
-"""The ablation summary: the paper's Table 1, Table 2 and upper-bound layouts, this run next to the paper."""
+"""The ablation summary: the paper's Table 1, Table 2 and upper-bound layouts, this run next to the paper;
+under several seeds, each arm's mean and spread over them and each claim's verdict per seed."""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from synloc_exp.evaluation.claims import HOLDS, TABLE_METRICS
 
 # The paper's published numbers (public test; challenge where given). Sources: Tables 1-4.
 PAPER_TABLE1 = {
@@ -48,6 +54,8 @@ PAPER_TABLE2 = {
     ),
 }
 TABLE2_ORDER = ("B1", "C", "B2", "A2", "A1")
+# The headline figures an arm gets over seeds: Table 1's, then the box statistics the claims compare.
+SEED_METRICS = (*TABLE_METRICS, "box_AP_S", "box_AP_L", "box_AR_L")
 PAPER_GEOMETRY = {"gc_curve_mae_px": 0.333, "gc_pearson": 0.8963, "gc_bias_px": -1.214, "gc_near_field_mae_px": 24.830}
 PAPER_UPPER_BOUND = {"A1": 0.9744, "GT": 0.9886}
 LOCSIM_COLUMNS = (
@@ -228,14 +236,210 @@ def stage_table(stages: list[Mapping]) -> str:
     return _table(["experiment", "stage", "key", "status", "wall (s)", "peak RSS (MB)"], rows)
 
 
+def _claim_value(metric: str, value) -> str:
+    """A figure of ``metric`` in the summary's units: LocSim x 100, everything else as logged."""
+    return _fmt(value, "locsim" in metric)
+
+
+def _claim_diff(metric: str, value) -> str:
+    if value is None or math.isnan(value):
+        return "--"
+    return f"{100 * value:+.2f}" if "locsim" in metric else f"{value:+.4f}"
+
+
+def _compared(claim: Mapping) -> tuple[str, str]:
+    """A claim's "metric" and "arms" cells: the metric and "a - b" across two arms, "m_a - m_b" and the arm
+    within one."""
+    compared = " - ".join(claim["sides"])
+    return (compared, claim["arms"][0]) if len(claim["arms"]) == 1 else (claim["metrics"][0], compared)
+
+
+def _claimed_bound(claim: Mapping) -> str:
+    sign = ">" if claim["direction"] == "greater" else "<"
+    return f"{sign} {_claim_diff(claim['metrics'][0], claim['than']).lstrip('+')}"
+
+
+def claims_table(report: Mapping) -> str:
+    """One row per claim of a claims report (``claims.json``): the finding, what is compared, this run's and the
+    paper's figures, the paired difference with its interval, the claimed bound and the verdict."""
+    rows = []
+    for c in report["claims"]:
+        metric, within = c["metrics"][0], len(c["arms"]) == 1
+        what, arms = _compared(c)
+        # Within one arm the sides are metrics, each in its own units; across arms both are the one metric.
+        units = c["sides"] if within else [metric, metric]
+        here = ", ".join(_claim_value(m, c["values"].get(side)) for m, side in zip(units, c["sides"], strict=True))
+        paper = ", ".join(_claim_value(m, c["paper"].get(side)) for m, side in zip(units, c["sides"], strict=True))
+        diff, lo, hi = (_claim_diff(metric, c[key]) for key in ("diff", "lo", "hi"))
+        difference = "--" if c["diff"] is None else f"{diff} [{lo}, {hi}]"
+        verdict = c["verdict"] + (f" ({c['note']})" if c["note"] else "")
+        rows.append([c["finding"], what, arms, here, paper, difference, _claimed_bound(c), verdict])
+    header = ["finding", "metric", "arms", "this run (a, b)", "paper (a, b)", "a - b [interval]", "claimed", "verdict"]
+    return _table(header, rows)
+
+
+def intervals_table(report: Mapping) -> str:
+    """Every bootstrapped arm's figures, each with its interval, one column per metric."""
+    intervals = report["intervals"]
+    metrics = list(dict.fromkeys(m for values in intervals.values() for m in values))
+    rows = []
+    for arm, values in intervals.items():
+        cells = []
+        for m in metrics:
+            v = values.get(m)
+            cells.append(
+                "--"
+                if v is None
+                else f"{_claim_value(m, v['point'])} [{_claim_value(m, v['lo'])}, {_claim_value(m, v['hi'])}]"
+            )
+        rows.append([arm] + cells)
+    return _table(["arm"] + metrics, rows)
+
+
+def claims_sections(report: Mapping) -> list[str]:
+    """The "Claims" and "Intervals" sections of a claims report, with the bootstrap's settings stated."""
+    split = report["split"]
+    if "error" in report:
+        return [f"## Claims ({split})", f"The claims were not judged: {report['error']}"]
+    b = report["bootstrap"]
+    method = (
+        f"Paired bootstrap of the {split} frames: {b['resamples']} resamples (seed {b['seed']}), the same "
+        f"resample for every arm; {100 * b['level']:g} % percentile intervals. LocSim x 100, its differences "
+        "in points. A claim holds when the whole interval of a - b lies on the claimed side of the bound, is "
+        "contradicted when it lies wholly on the other side, and is not resolved when it contains the bound."
+    )
+    skipped = [f"- {arm}: left out ({why})" for arm, why in report.get("skipped", {}).items()]
+    parts = [f"## Claims: the paper's findings on {split}", method, *(["\n".join(skipped)] if skipped else [])]
+    parts.append(claims_table(report))
+    if report["intervals"]:
+        parts += [f"## Intervals ({split}, {100 * b['level']:g} %)", intervals_table(report)]
+    return parts
+
+
+def seed_statistics(
+    results: Mapping[str, Mapping[str, float]],
+    seeds: Mapping[str, Mapping[str, str]],
+    metrics: Sequence[str] = SEED_METRICS,
+    split: str = "test",
+) -> dict[str, dict[str, dict[str, float]]]:
+    """Arm -> metric -> ``{mean, std, min, max, n}`` of ``split``'s figure over the seeds. ``seeds``: seed -> arm
+    (the job's label without its seed) -> job label in ``results``. Only finite figures count (``n`` of them);
+    ``std`` is the sample standard deviation (n - 1), NaN from one figure; a metric no seed of the arm logged is
+    left out."""
+    stats: dict[str, dict[str, dict[str, float]]] = {}
+    for arm in dict.fromkeys(arm for labels in seeds.values() for arm in labels):
+        stats[arm] = {}
+        for metric in metrics:
+            logged = [results.get(labels[arm], {}).get(f"{split}/{metric}") for labels in seeds.values()]
+            values = np.array([v for v in logged if v is not None and math.isfinite(v)], dtype=np.float64)
+            if values.size:
+                stats[arm][metric] = {
+                    "mean": float(values.mean()),
+                    "std": float(values.std(ddof=1)) if values.size > 1 else math.nan,
+                    "min": float(values.min()),
+                    "max": float(values.max()),
+                    "n": int(values.size),
+                }
+    return stats
+
+
+def seed_sections(
+    stats: Mapping[str, Mapping[str, Mapping[str, float]]], seeds: Sequence[str], split: str = "test"
+) -> list[str]:
+    """The "Over seeds" section of :func:`seed_statistics`: one table per arm, one row per headline metric."""
+    names = {key: label for label, key in (*LOCSIM_COLUMNS, *BOX_COLUMNS)}
+    parts = [
+        f"## Over seeds: each arm's mean and spread ({split}; seeds {', '.join(seeds)})",
+        "Per arm, the mean over the seeds that logged the figure, its sample standard deviation (n - 1) and its "
+        "range. LocSim x 100, its standard deviation in points.",
+    ]
+    for arm, values in stats.items():
+        rows = [
+            [
+                names.get(metric, metric),
+                _claim_value(metric, v["mean"]),
+                _claim_value(metric, v["std"]),
+                f"{_claim_value(metric, v['min'])} - {_claim_value(metric, v['max'])}",
+                str(v["n"]),
+            ]
+            for metric, v in values.items()
+        ]
+        table = _table(["metric", "mean", "std", "min - max", "seeds"], rows) if rows else "no headline figure logged"
+        parts += [f"### {arm}", table]
+    return parts
+
+
+def claims_over_seeds(per_seed: Mapping[str, Mapping]) -> list[dict[str, Any]]:
+    """Each claim across per-seed claims reports (seed -> :func:`~synloc_exp.evaluation.claims.claims_report` of
+    the same claims): its verdict and difference a - b per seed, their mean over the seeds that gave a finite
+    one (None where none did), and on how many of the seeds it holds."""
+    seeds = list(per_seed)
+    over = []
+    for judged in zip(*(per_seed[s]["claims"] for s in seeds), strict=True):
+        first = judged[0]
+        diffs = [c["diff"] for c in judged if c["diff"] is not None and math.isfinite(c["diff"])]
+        over.append(
+            {
+                **{key: first[key] for key in ("id", "finding", "arms", "metrics", "sides", "direction", "than")},
+                "verdicts": {s: c["verdict"] for s, c in zip(seeds, judged, strict=True)},
+                "diffs": {s: c["diff"] for s, c in zip(seeds, judged, strict=True)},
+                "diff_mean": float(np.mean(diffs)) if diffs else None,
+                "holds": sum(c["verdict"] == HOLDS for c in judged),
+                "seeds": len(judged),
+            }
+        )
+    return over
+
+
+def claims_per_seed_sections(report: Mapping) -> list[str]:
+    """The "Claims per seed" section of a sweep under several seeds (``claims.json`` with ``per_seed``): each
+    claim's verdict per seed, the mean of its difference over the seeds and on how many it holds."""
+    split, b, seeds = report["split"], report["bootstrap"], list(report["per_seed"])
+    method = (
+        f"Paired bootstrap of the {split} frames, once per seed over that seed's arms: {b['resamples']} resamples "
+        f"(seed {b['seed']}), {100 * b['level']:g} % percentile intervals, each verdict as in a single run "
+        "(claims.json's per_seed holds every seed's intervals). The mean of a - b is over the seeds that "
+        "measured it; LocSim differences in points."
+    )
+    skipped = [
+        f"- seed {seed}: {arm} left out ({why})"
+        for seed, seed_report in report["per_seed"].items()
+        for arm, why in seed_report.get("skipped", {}).items()
+    ]
+    rows = []
+    for c in report["over_seeds"]:
+        what, arms = _compared(c)
+        verdicts = [c["verdicts"][s] for s in seeds]
+        mean = _claim_diff(c["metrics"][0], c["diff_mean"])
+        rows.append(
+            [
+                c["finding"],
+                what,
+                arms,
+                *verdicts,
+                mean,
+                _claimed_bound(c),
+                f"holds on {c['holds']} of {c['seeds']} seeds",
+            ]
+        )
+    header = ["finding", "metric", "arms", *(f"seed {s}" for s in seeds), "mean a - b", "claimed", "seeds holding"]
+    parts = [f"## Claims per seed: the paper's findings on {split}", method, *(["\n".join(skipped)] if skipped else [])]
+    return parts + [_table(header, rows)]
+
+
 def render(
     results: Mapping[str, Mapping[str, float]],
     stages: list[Mapping],
     header: Mapping[str, str],
     submissions: Mapping[str, Mapping[str, Mapping]] | None = None,
+    claims: Mapping | None = None,
+    seeds: Mapping[str, Mapping[str, str]] | None = None,
 ) -> str:
     """The whole summary as markdown; the paper's layouts when the sweep holds the ablation's arms.
-    ``submissions``: per experiment, ``{split: {zip, server, scored}}`` (the experiments' result files)."""
+    ``submissions``: per experiment, ``{split: {zip, server, scored}}`` (the experiments' result files);
+    ``claims``: the claims report (``claims.json``, :func:`~synloc_exp.evaluation.claims.claims_report`, or its
+    ``per_seed`` form); ``seeds``: seed -> arm -> job label, for a sweep under several seeds (its arms' mean and
+    spread over them)."""
     meta = "\n".join(f"- {k}: {v}" for k, v in header.items())
     parts = ["# Sweep summary", meta]
     if set(TABLE2_ORDER) & set(results):
@@ -248,8 +452,12 @@ def render(
             upper_bound_table(results),
         ]
     parts += ["## mAP-LocSim per experiment (test, threshold from val)", locsim_table(results)]
+    if seeds and len(seeds) > 1:
+        parts += seed_sections(seed_statistics(results, seeds), list(seeds))
     if any(f"test/{key}" in m for m in results.values() for key in PAPER_GEOMETRY):
         parts += ["## Geometric consistency (Table 3)", geometry_table(results)]
+    if claims:
+        parts += claims_per_seed_sections(claims) if "per_seed" in claims else claims_sections(claims)
     parts += ["## Tiling and throughput (test)", tiling_table(results)]
     if submissions and any(submissions.values()):
         unscored = sorted({s for splits in submissions.values() for s, e in splits.items() if not e.get("scored")})

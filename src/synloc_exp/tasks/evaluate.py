@@ -5,6 +5,11 @@ Metric names and the threshold protocol are :func:`synloc_exp.evaluation.evaluat
 The threshold is ``task.score_threshold`` when given, else the one in ``task.val_metrics`` (an experiment's or
 this task's ``metrics.json``, or a submission's ``metadata.json``), else the best-F1 one at tau 1 on
 ``task.val_predictions`` (val scored alongside, exactly as the experiment does), else on the split itself.
+
+``task.arms`` (experiments' output folders by arm name, or one sweep folder) judges the claims (``claims``)
+instead, on a paired bootstrap of ``bootstrap.split`` exactly as an ablation's summary does
+(:func:`~synloc_exp.orchestration.sweep.assess_claims`): the tables are printed and written to ``claims.md``,
+the report to ``claims.json``, and ``claim/<id>/diff|lo|hi`` are the run's metrics.
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from synloc_exp.data.format import has_ground_truth
 from synloc_exp.data.sources import data_root, split_annotation_path
@@ -27,8 +32,12 @@ from synloc_exp.evaluation import (
     submission_server,
     val_score_threshold,
 )
+from synloc_exp.evaluation.claims import claim_metrics
 from synloc_exp.evaluation.inputs import EvaluationInputError, load_gt, no_ground_truth
-from synloc_exp.io import write_json
+from synloc_exp.io import atomic_write, write_json
+from synloc_exp.orchestration.sweep import CLAIMS_FILE, assess_claims, bootstrap_settings, collect_results
+from synloc_exp.orchestration.validation import ConfigError, config_claims
+from synloc_exp.reporting.summary import claims_sections
 
 log = logging.getLogger(__name__)
 
@@ -52,10 +61,52 @@ def _threshold(task: DictConfig) -> tuple[float | None, str]:
     return None, "val" if task.val_predictions is not None else "best_f1"
 
 
+def _arm_folders(arms) -> dict[str, Path]:
+    """``task.arms``: a map of arm names to experiments' output folders, or a sweep folder of them."""
+    if isinstance(arms, DictConfig):
+        arms = OmegaConf.to_container(arms, resolve=True)
+    if not (isinstance(arms, str) and arms) and not (
+        isinstance(arms, dict) and arms and all(isinstance(p, str) and p for p in arms.values())
+    ):
+        raise ConfigError(
+            [
+                "config key 'task.arms': expected a sweep folder, or a map of arm names to experiments' output "
+                f"folders ({{A1: runs/a1, B1: runs/b1}}), got {arms!r}"
+            ]
+        )
+    if isinstance(arms, str):
+        if not Path(arms).is_dir():
+            raise FileNotFoundError(f"task.arms: sweep folder not found: {arms}")
+        _, _, outputs = collect_results(Path(arms))
+        if not outputs:
+            raise EvaluationInputError(f"task.arms: {arms} holds no job folder with a result.json")
+        return {name: Path(out["job_dir"]) for name, out in outputs.items()}
+    return {str(name): Path(folder) for name, folder in arms.items()}
+
+
+def run_claims(cfg: DictConfig, tracker) -> dict[str, float]:
+    """``task.arms``: the claims' verdicts and the arms' intervals on ``bootstrap.split``, printed and written."""
+    split = str(cfg.bootstrap.split)
+    gt = Path(cfg.task.gt) if cfg.task.gt is not None else None
+    report = assess_claims(_arm_folders(cfg.task.arms), config_claims(cfg), bootstrap_settings(cfg), split, gt)
+    out_dir = Path(cfg.paths.output_dir)
+    text = "\n\n".join(claims_sections(report)) + "\n"
+    with atomic_write(out_dir / "claims.md") as handle:
+        handle.write(text)
+    for path in (write_json(out_dir / CLAIMS_FILE, report, indent=1), out_dir / "claims.md"):
+        tracker.log_artifact(path)
+    print(text)
+    return claim_metrics(report)
+
+
 def run(cfg: DictConfig, tracker) -> dict[str, float]:
     task = cfg.task
+    if task.get("arms") is not None:
+        return run_claims(cfg, tracker)
     if task.predictions is None:
-        raise ValueError("task=evaluate needs task.predictions=<results json>")
+        raise ValueError(
+            "task=evaluate needs task.predictions=<results json>, or task.arms=<sweep folder or {arm: run folder}>"
+        )
     split = task.split
     files = {split: str(task.predictions)}
     if task.val_predictions is not None and split != task.threshold_split:

@@ -1,0 +1,55 @@
+"""The CPU kernels pinned to AVX2 before torch loads, and what a run records of its machine."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from synloc_exp.machine import MODE_VARIABLE, PINNED, machine_tags, pin_cpu_kernels
+
+
+def test_pin_sets_every_knob_and_keeps_the_users_values():
+    env = {"MKL_CBWR": "COMPATIBLE"}
+    values = pin_cpu_kernels(env)
+    assert env["ATEN_CPU_CAPABILITY"] == "avx2" and env["ONEDNN_MAX_CPU_ISA"] == "AVX2"
+    assert env["MKL_CBWR"] == "COMPATIBLE"  # the user's value wins
+    assert values == {name: env[name] for name in PINNED}
+
+
+def test_native_mode_sets_nothing_and_a_bad_mode_is_named():
+    env = {MODE_VARIABLE: "native"}
+    assert pin_cpu_kernels(env) == dict.fromkeys(PINNED, "")
+    assert set(env) == {MODE_VARIABLE}
+    with pytest.raises(ValueError, match=rf"{MODE_VARIABLE}: expected one of .*got 'avx512'"):
+        pin_cpu_kernels({MODE_VARIABLE: "avx512"})
+
+
+def _capability_after_entry_point(extra_env: dict[str, str]) -> str:
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k not in PINNED and k != MODE_VARIABLE} | extra_env
+    code = "import synloc_exp.__main__, torch; print(torch.backends.cpu.get_cpu_capability())"
+    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+
+
+def _has_avx2() -> bool:
+    try:
+        return " avx2" in open("/proc/cpuinfo", encoding="utf-8").read()
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not _has_avx2(), reason="the CPU has no AVX2")
+def test_the_entry_point_pins_torch_to_avx2_before_it_loads():
+    assert _capability_after_entry_point({}).strip() == "AVX2"
+    native = _capability_after_entry_point({MODE_VARIABLE: "native"}).strip()
+    assert native == machine_tags()["machine.cpu_capability"]  # this test process runs unpinned
+
+
+def test_machine_tags_name_the_cpu_and_the_kernels():
+    tags = machine_tags()
+    assert tags["machine.cpu_kernels"].count("=") == len(PINNED)
+    assert tags["machine.cpu_avx512"] in ("true", "false")
+    assert int(tags["machine.cores"]) >= 1 and tags["machine.gpu"]
