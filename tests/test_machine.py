@@ -53,3 +53,19 @@ def test_machine_tags_name_the_cpu_and_the_kernels():
     assert tags["machine.cpu_kernels"].count("=") == len(PINNED)
     assert tags["machine.cpu_avx512"] in ("true", "false")
     assert int(tags["machine.cores"]) >= 1 and tags["machine.gpu"]
+
+
+def test_the_cpu_kernels_are_part_of_every_stage_key(monkeypatch):
+    """Another oneDNN setting gives another training, detection and localization stage (same config)."""
+    from synloc_exp.orchestration import specs
+    from synloc_exp.orchestration.config import compose
+
+    cfg = compose(["+experiment=A1", "scale=smoke"])
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
+    before = specs.model_spec(cfg, "pose", {"train": "f", "val": "g"})
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX512_CORE")
+    after = specs.model_spec(cfg, "pose", {"train": "f", "val": "g"})
+    assert before["cpu_kernels"]["onednn_max_isa"] == "AVX2" and after["cpu_kernels"]["onednn_max_isa"] == "AVX512_CORE"
+    assert {k: v for k, v in before.items() if k != "cpu_kernels"} == {
+        k: v for k, v in after.items() if k != "cpu_kernels"
+    }

@@ -5,11 +5,13 @@ defaults: [rtmdet_tiny, _self_]
 name: demo_rtmdet
 input_size: 320
 # Epochs per training domain. A frame gives 8 SAHI crops, each as costly as a whole letterboxed frame, so the
-# crop detector gets fewer epochs: 6 (900 steps of 16) against 24 full-frame ones (456 steps), to keep the
-# demo ablation short. Stage times and AP50 per crop epoch: docs/results.md.
+# crop detector gets fewer epochs: 5 (750 steps of 16) against 20 full-frame ones (380 steps). Both were one
+# sixth longer (6 and 24) until the CPU kernels were pinned to AVX2 (issue 26), which costs this AVX-512 machine
+# a fifth of its speed and left the ablation over its 45 minutes on AVX2-only CPUs. Stage times and AP50 per
+# crop epoch: docs/results.md.
 epochs_by_domain:
-  full: 24
-  sahi_crops: 6
+  full: 20
+  sahi_crops: 5
 epochs: ${.epochs_by_domain.${.train_domain}}
 batch_size: 16
 
@@ -35,5 +37,10 @@ module:
 data:
   val_batch_size: 32
   num_workers: 1
-  # The zoom of whole frames (issue 26) is off until measured; to try it on the full-frame detector:
-  # pixels: frames, zoom_prob: 0.5, zoom_range: [1.0, 3.0] (3: the 960x540 frames' native pixels at input 320).
+  # Samples cut from the decoded frames (no JPEG cache), so that the whole frames can be zoomed: half of the
+  # full-frame detector's samples see the frame at 1x to 3x its fit-to-input scale (3: the 960x540 frames' native
+  # pixels at input 320, what the 320-px tiles of B2 and A2 show it), as the paper's COCO-trained detector saw
+  # people at many scales (issue 26). The crop detector is not zoomed.
+  pixels: frames
+  zoom_prob: 0.5
+  zoom_range: [1.0, 3.0]

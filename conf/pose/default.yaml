@@ -42,5 +42,5 @@ data:
     dropout_prob: 0.2
 
 trainer:
-  max_epochs: 24
+  max_epochs: 20  # 24 until the CPU kernels were pinned (issue 26; see conf/detector/default.yaml)
   check_val_every_n_epoch: 4

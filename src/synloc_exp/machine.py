@@ -52,6 +52,19 @@ def pin_cpu_kernels(environ: MutableMapping[str, str] | None = None) -> dict[str
     return {name: env.get(name, "") for name in PINNED}
 
 
+def cpu_kernels() -> dict[str, str]:
+    """The CPU code paths this process computes with: torch's ATen capability as torch reports it (what the pin
+    got, or the CPU's own when torch loaded first), and oneDNN's and MKL's settings. Part of every stage key: a
+    model trained under other kernels is another model."""
+    import torch
+
+    return {
+        "aten": torch.backends.cpu.get_cpu_capability(),
+        "onednn_max_isa": os.environ.get("ONEDNN_MAX_CPU_ISA", "native"),
+        "mkl_cbwr": os.environ.get("MKL_CBWR", "native"),
+    }
+
+
 def _cpu_model() -> str:
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as handle:

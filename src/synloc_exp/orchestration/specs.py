@@ -16,6 +16,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from synloc_exp.data.sources import data_root
 from synloc_exp.io import sha256_file
+from synloc_exp.machine import cpu_kernels
 from synloc_exp.orchestration.stages import StageResult
 from synloc_exp.training.trainer import trainer_config
 
@@ -41,7 +42,8 @@ DATA_READING = ("scale",)
 # claimed by two boxes stays a positive of the one it overlaps most (the assigner's ultralytics rule);
 # train_detector 4, train_pose 3: the stage keeps a weights-only export (weights.pt) and training.json, its
 # resume checkpoints only while unfinished; detect 2, localize 3: both networks run with their BatchNorms folded
-# into the convolutions (float rounding), the SAHI arm's full-frame pass in the windows' forward passes.
+# into the convolutions (float rounding), the SAHI arm's full-frame pass in the windows' forward passes. Every key
+# also holds the CPU kernels the process computes with (synloc_exp.machine.cpu_kernels).
 STAGE_FORMAT = {"train_detector": 4, "train_pose": 3, "detect": 2, "localize": 3}
 
 
@@ -151,6 +153,7 @@ def model_spec(cfg: DictConfig, model: str, fingerprints: Mapping[str, str]) -> 
         model: node,
         "trainer": {k: v for k, v in trainer.items() if k not in NOT_RESULT["trainer"]},
         "seed": cfg.seed,
+        "cpu_kernels": cpu_kernels(),
         "data_settings": _data(cfg),
         "data": {split: fingerprints[split] for split in training_splits(cfg[model])},
     }
@@ -162,6 +165,7 @@ def model_spec(cfg: DictConfig, model: str, fingerprints: Mapping[str, str]) -> 
 def detect_spec(cfg: DictConfig, split: str, fingerprint: str, detector: StageResult | None) -> dict:
     return {
         "format": STAGE_FORMAT["detect"],
+        "cpu_kernels": cpu_kernels(),
         "split": split,
         "data": fingerprint,
         "data_settings": _data(cfg),
@@ -179,6 +183,7 @@ def localize_spec(
 ) -> dict:
     return {
         "format": STAGE_FORMAT["localize"],
+        "cpu_kernels": cpu_kernels(),
         "split": split,
         "data": fingerprint,
         "data_settings": _data(cfg),
