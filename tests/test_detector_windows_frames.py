@@ -430,16 +430,20 @@ def _detector_key(overrides: list[str]) -> str:
 NEW_KEYS = ("pixels", "zoom_prob", "zoom_range")
 
 
+# The JPEG cache without zoom: the detector data settings as they were before `pixels` and the zoom existed.
+AS_BEFORE = ["detector.data.pixels=cache", "detector.data.zoom_prob=0.0", "detector.data.zoom_range=[1.0,1.0]"]
+
+
 @pytest.mark.parametrize("experiment", ["A1", "C"])
 @pytest.mark.parametrize("scale", ["demo", "smoke"])
-def test_the_new_settings_at_their_defaults_leave_every_key_as_it_was(experiment, scale):
-    base = [f"+experiment={experiment}", f"scale={scale}"]
+def test_the_new_settings_at_the_old_behaviour_leave_every_key_as_it_was(experiment, scale):
+    base = [f"+experiment={experiment}", f"scale={scale}", *AS_BEFORE]
     before = [*base, *(f"~detector.data.{key}" for key in NEW_KEYS)]  # the config as it was without them
     assert _detector_key(base) == _detector_key(before)
 
 
 def test_the_pixels_and_the_zoom_reach_the_training_key():
-    full, crops = ["+experiment=C"], ["+experiment=A1"]
+    full, crops = ["+experiment=C", *AS_BEFORE], ["+experiment=A1", *AS_BEFORE]
     frames = ["detector.data.pixels=frames"]
     zoom = [*frames, "detector.data.zoom_prob=0.5", "detector.data.zoom_range=[1.0,3.0]"]
     assert _detector_key(full + frames) != _detector_key(full)
@@ -454,20 +458,21 @@ def test_the_pixels_and_the_zoom_reach_the_training_key():
 def test_paper_scales_cut_the_samples_from_the_frames(scale):
     cfg = compose([f"scale={scale}"])
     assert cfg.detector.data.pixels == "frames" and cfg.detector.data.zoom_prob == 0.0
-    assert compose([]).detector.data.pixels == "cache"
+    demo = compose([]).detector.data  # the demo zooms its whole frames (issue 26), from the frames too
+    assert demo.pixels == "frames" and demo.zoom_prob > 0
 
 
 def test_the_data_module_of_the_config_gets_the_settings(root):
-    cfg = compose(["+experiment=C", "detector.data.pixels=frames", "detector.data.zoom_prob=0.5"])
-    dm = build_datamodule(cfg, "detector", root)
-    assert dm.cache_settings.pixels == "frames" and dm.zoom == {"zoom_prob": 0.5, "zoom_range": (1.0, 1.0)}
+    overrides = ["detector.data.pixels=frames", "detector.data.zoom_prob=0.25", "detector.data.zoom_range=[1.0,2.0]"]
+    dm = build_datamodule(compose(["+experiment=C", *overrides]), "detector", root)
+    assert dm.cache_settings.pixels == "frames" and dm.zoom == {"zoom_prob": 0.25, "zoom_range": (1.0, 2.0)}
 
 
 @pytest.mark.parametrize(
     ("overrides", "line"),
     [
         (
-            ["detector.data.zoom_prob=0.5"],
+            ["+experiment=C", "detector.data.pixels=cache", "detector.data.zoom_prob=0.5"],
             "config key 'detector.data.pixels': expected 'frames' with detector.data.zoom_prob=0.5 (the zoom cuts "
             "the frames' native pixels), got 'cache'",
         ),
@@ -506,3 +511,12 @@ def test_the_zoom_with_frames_validates():
     )
     validate_config(cfg, overrides=[])
     assert OmegaConf.to_container(cfg.detector.data.zoom_range) == [1.0, 3.0]
+
+
+def test_the_crop_detector_takes_the_jpeg_cache_whatever_the_zoom(root, tmp_path):
+    """The zoom acts on whole frames only, so the demo's zoom does not stop a crop detector on the JPEG cache."""
+    validate_config(compose(["+experiment=A1", "detector.data.pixels=cache"]), overrides=[])
+    crops = DetectorDataModule(root, tmp_path, "sahi_crops", SIZE, SIZE, pixels="cache", zoom_prob=0.5)
+    assert crops.dataset("train").zoom_prob == 0.0 and crops.cache_settings.pixels == "cache"
+    with pytest.raises(ValueError, match=r"pixels must be 'frames' \(detector.data.pixels\), got 'cache'"):
+        DetectorDataModule(root, tmp_path, "full", SIZE, pixels="cache", zoom_prob=0.5)

@@ -119,10 +119,13 @@ VALID_MUTATIONS = {
 REFUSED = {
     # A crop cache's key is computed from the data module the node builds; a _target_ naming another class
     # builds no data module at all.
-    ("detector.data._target_", "detector_crops"): InstantiationException,
-    ("pose.data._target_", "pose_crops"): InstantiationException,
-    # The zoom needs the frames' native pixels, which the JPEG cache of the base configs does not keep.
-    ("detector.data.zoom_prob", "detector_crops"): InstantiationException,
+    ("detector.data._target_", "detector_crops"): (InstantiationException, None),
+    ("pose.data._target_", "pose_crops"): (InstantiationException, None),
+    # The demo's whole frames are zoomed, which needs the frames' native pixels: the JPEG cache keeps none.
+    ("detector.data.pixels", "detector_crops"): (
+        InstantiationException,
+        lambda cfg: cfg.detector.train_domain == "full" and cfg.detector.data.zoom_prob > 0,
+    ),
 }
 
 
@@ -173,6 +176,8 @@ def _inputs(cfg, stage: str) -> dict:
             ignored = ignored + _unread_detector_data(resolved["detector"])
     if stage == "detector_crops" and _resolved(cfg, "detector.train_domain") != "sahi_crops":
         reads = tuple(r for r in reads if r != "grid")
+    if stage == "detector_crops" and _resolved(cfg, "detector.data.pixels") == "frames":
+        ignored = ignored + ("detector.data.jpeg_quality",)  # nothing is encoded when the frames are cut
     if stage == "localize":
         ignored = ignored + tuple(f"pipeline.{k}" for k in PIPELINE_RUNTIME)
     return {
@@ -201,8 +206,9 @@ def test_every_leaf_changes_exactly_the_stages_that_depend_on_it(base):
         OmegaConf.update(cfg, path, _mutated(value, path), force_add=True)
         checked += 1
         for stage, spec in STAGES.items():
-            if (path, stage) in REFUSED:
-                with pytest.raises(REFUSED[path, stage]):
+            error, when = REFUSED.get((path, stage), (None, None))
+            if error is not None and (when is None or when(cfg)):
+                with pytest.raises(error):
                     stage_key(spec(cfg))
                 continue
             changed = stage_key(spec(cfg)) != keys[stage]

@@ -321,9 +321,10 @@ def claims_problems(cfg: DictConfig) -> list[str]:
 
 
 def detector_problems(cfg: DictConfig) -> list[str]:
-    """A zoom (``detector.data.zoom_prob`` > 0) without the frames' native pixels to cut it from."""
+    """A zoom (``detector.data.zoom_prob`` > 0) of whole frames without the frames' native pixels to cut it from
+    (the crops of ``train_domain: sahi_crops`` are never zoomed)."""
     data = OmegaConf.select(cfg, "detector.data", default=None)
-    if not isinstance(data, DictConfig):
+    if not isinstance(data, DictConfig) or OmegaConf.select(cfg, "detector.train_domain", default=None) != "full":
         return []
     zoom, pixels = data.get("zoom_prob", 0.0), data.get("pixels", "cache")
     if not _is_number(zoom) or zoom <= 0 or pixels == "frames":

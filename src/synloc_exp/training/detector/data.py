@@ -81,7 +81,7 @@ class DetectorDataModule(L.LightningDataModule):
         super().__init__()
         if input_size % 32:
             raise ValueError(f"detector input_size must be a multiple of 32, got {input_size}")
-        if float(zoom_prob) > 0 and pixels != "frames":
+        if train_domain == "full" and float(zoom_prob) > 0 and pixels != "frames":
             raise ValueError(
                 f"detector zoom_prob={zoom_prob}: the zoom cuts the frames' native pixels, so pixels must be "
                 f"'frames' (detector.data.pixels), got {pixels!r}"
