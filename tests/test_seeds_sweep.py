@@ -17,7 +17,7 @@ from synloc_exp.orchestration.config import compose
 from synloc_exp.orchestration.sweep import PARENT_ENV, SweepTracking, metric_label, seed_arms
 from synloc_exp.orchestration.tracking import MlflowTracker
 from synloc_exp.reporting.summary import seed_statistics
-from test_summary import _job
+from test_summary import _job, shifted_detections
 
 ARMS = ("C", "B1", "B2", "A1", "A2", "GT", "bbox_bottom")
 NAN = float("nan")
@@ -53,23 +53,11 @@ def seeds_sweep(tmp_path: Path, seeds: tuple[str, ...] = ("0", "1")) -> Path:
     gt = synthetic_coco(sizes=[(64, 48)] * 6, people=3)
     write_json(root / "annotations" / "test.json", gt)
 
-    def detections(shift: float, boxes: bool = True) -> list:
-        return [
-            {
-                "image_id": a["image_id"],
-                "category_id": 1,
-                "score": 0.9,
-                "position_on_pitch": [a["position_on_pitch"][0] + shift, a["position_on_pitch"][1]],
-                **({"bbox": a["bbox"]} if boxes else {}),
-            }
-            for a in gt["annotations"]
-        ]
-
     sweep, num = tmp_path / "sweep", 0
     for seed in seeds:
         shifts = {"A1": (0.0, True), "B1": (3.0, True), "GT": (0.0 if seed == "0" else 3.0, False)}
         for name, (shift, boxes) in shifts.items():
-            job = _job(sweep, num, f"{name}_seed{seed}", root, detections(shift, boxes), 0.0)
+            job = _job(sweep, num, f"{name}_seed{seed}", root, shifted_detections(gt, shift, boxes), 0.0)
             result = read_json(job / "result.json")
             result["experiment"] = name
             result["overrides"] = [f"seed={seed}", f"+experiment={name}", "scale=smoke"]

@@ -131,6 +131,20 @@ def _job(sweep: Path, num: int, name: str, root: Path, predictions: list | None,
     return job
 
 
+def shifted_detections(gt: dict, shift: float, boxes: bool = True) -> list:
+    """One detection per athlete of ``gt`` at score 0.9, ``shift`` metres off in x, with its box or without."""
+    return [
+        {
+            "image_id": a["image_id"],
+            "category_id": 1,
+            "score": 0.9,
+            "position_on_pitch": [a["position_on_pitch"][0] + shift, a["position_on_pitch"][1]],
+            **({"bbox": a["bbox"]} if boxes else {}),
+        }
+        for a in gt["annotations"]
+    ]
+
+
 def fake_sweep(tmp_path: Path) -> Path:
     """A sweep of four jobs on a 6-frame test split: A1 places every athlete exactly, with its box; B1 the same
     boxes 3 m off (LocSim 0.05^9, no match at any LocSim threshold); GT exact, without boxes (its result.json
@@ -139,23 +153,11 @@ def fake_sweep(tmp_path: Path) -> Path:
     gt = synthetic_coco(sizes=[(64, 48)] * 6, people=3)
     write_json(root / "annotations" / "test.json", gt)
 
-    def detections(shift: float, boxes: bool = True) -> list:
-        return [
-            {
-                "image_id": a["image_id"],
-                "category_id": 1,
-                "score": 0.9,
-                "position_on_pitch": [a["position_on_pitch"][0] + shift, a["position_on_pitch"][1]],
-                **({"bbox": a["bbox"]} if boxes else {}),
-            }
-            for a in gt["annotations"]
-        ]
-
     sweep = tmp_path / "sweep"
     arms = {
-        "A1": (detections(0.0), 1.0),
-        "B1": (detections(3.0), 0.0),
-        "GT": (detections(0.0, boxes=False), 0.5),
+        "A1": (shifted_detections(gt, 0.0), 1.0),
+        "B1": (shifted_detections(gt, 3.0), 0.0),
+        "GT": (shifted_detections(gt, 0.0, boxes=False), 0.5),
         "X": (None, float("nan")),
     }
     for num, (name, (predictions, logged)) in enumerate(arms.items()):
