@@ -70,6 +70,7 @@ def reference(fake_root, tmp_path_factory) -> dict[str, bytes]:
     return _files(_build(fake_root, tmp_path_factory.mktemp("reference")).path)
 
 
+@pytest.mark.slow  # spawns 2 worker processes that import torch: ~25 s on the 2-core machine
 def test_the_cache_has_the_same_bytes_for_any_workers_and_shards(
     fake_root, tmp_path, reference, one_frame_shards, caplog
 ):
@@ -110,6 +111,7 @@ def test_a_killed_build_resumes_from_its_finished_shards(fake_root, tmp_path, re
     assert not build.exists()
 
 
+@pytest.mark.slow  # spawns 2 worker processes: ~15 s
 def test_a_worker_error_fails_the_build_and_keeps_the_finished_shards(tmp_path, one_frame_shards):
     root = make_fake_root(tmp_path / "root")
     (root / "train" / "000004.jpg").write_bytes(b"not a jpeg")  # frame 3, the last shard
