@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from synloc_exp.machine import MODE_VARIABLE, PINNED, machine_tags, pin_cpu_kernels
+from synloc_exp.machine import MODE_VARIABLE, PINNED, cpu_flags, machine_tags, pin_cpu_kernels
 
 
 def test_pin_sets_every_knob_and_keeps_the_users_values():
@@ -34,14 +34,7 @@ def _capability_after_entry_point(extra_env: dict[str, str]) -> str:
     return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
 
 
-def _has_avx2() -> bool:
-    try:
-        return " avx2" in open("/proc/cpuinfo", encoding="utf-8").read()
-    except OSError:
-        return False
-
-
-@pytest.mark.skipif(not _has_avx2(), reason="the CPU has no AVX2")
+@pytest.mark.skipif("avx2" not in cpu_flags(), reason="the CPU has no AVX2")
 def test_the_entry_point_pins_torch_to_avx2_before_it_loads():
     assert _capability_after_entry_point({}).strip() == "AVX2"
     native = _capability_after_entry_point({MODE_VARIABLE: "native"}).strip()

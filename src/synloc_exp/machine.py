@@ -65,26 +65,21 @@ def cpu_kernels() -> dict[str, str]:
     }
 
 
-def _cpu_model() -> str:
+def _cpuinfo(field: str) -> str | None:
+    """The first ``field`` of ``/proc/cpuinfo`` (its value after the colon), or None where there is none."""
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as handle:
             for line in handle:
-                if line.startswith("model name"):
+                if line.startswith(field):
                     return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return platform.processor() or platform.machine()
+    return None
 
 
-def _cpu_flags() -> set[str]:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as handle:
-            for line in handle:
-                if line.startswith("flags"):
-                    return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
+def cpu_flags() -> set[str]:
+    """The instruction-set flags the CPU reports (``avx2``, ``avx512f``, ...); empty where unknown."""
+    return set((_cpuinfo("flags") or "").split())
 
 
 def machine_tags() -> dict[str, str]:
@@ -92,9 +87,9 @@ def machine_tags() -> dict[str, str]:
     AVX-512, the kernels torch dispatches to and the pinned variables, torch's version, the GPU."""
     import torch
 
-    flags = _cpu_flags()
+    flags = cpu_flags()
     tags = {
-        "machine.cpu": _cpu_model(),
+        "machine.cpu": _cpuinfo("model name") or platform.processor() or platform.machine(),
         "machine.cores": str(os.cpu_count() or 0),
         "machine.cpu_avx512": str("avx512f" in flags).lower(),
         "machine.cpu_capability": torch.backends.cpu.get_cpu_capability(),

@@ -93,8 +93,8 @@ class ConvModule(nn.Module):
 
 def fuse_conv_bn(net: nn.Module) -> nn.Module:
     """``net`` (in eval mode) with every :class:`ConvModule`'s BatchNorm folded into its convolution, in place:
-    the same function up to float rounding (about 1e-6 relative), a fifth less CPU time per forward of the
-    demo detector (measured by helper profiling on the 2-core machine). For networks loaded for inference."""
+    the same function up to float rounding, fewer operations per forward. For networks loaded for inference
+    (the SAHI comparison in ``docs/results.md`` section 9 has its effect on speed)."""
     net.eval()
     for module in net.modules():
         if isinstance(module, ConvModule):
