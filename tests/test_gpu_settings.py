@@ -60,9 +60,13 @@ def test_paper_scale_takes_its_workers_from_the_machine(monkeypatch):
 
 
 def test_the_demo_keeps_its_own_settings():
-    """Its pose model trains on one thread with one loader worker by design (conf/pose/default.yaml)."""
+    """Its models train and infer on two threads with one loader worker, whatever the machine's cores, by design
+    (conf/detector/default.yaml, conf/pose/default.yaml); the paper scale leaves the threads to torch."""
     cfg = compose([])
     assert (cfg.pipeline.num_workers, cfg.detector.data.num_workers, cfg.pose.data.num_workers) == (1, 1, 1)
+    assert (cfg.detector.num_threads, cfg.pose.num_threads) == (2, 2)
+    paper = compose(["scale=paper"])
+    assert (paper.detector.num_threads, paper.pose.num_threads) == (None, None)
     assert cfg.trainer.precision == "32-true" and cfg.pipeline.autocast is False
 
 

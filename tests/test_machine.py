@@ -26,19 +26,30 @@ def test_native_mode_sets_nothing_and_a_bad_mode_is_named():
         pin_cpu_kernels({MODE_VARIABLE: "avx512"})
 
 
-def _capability_after_entry_point(extra_env: dict[str, str]) -> str:
+# numpy's dispatch targets above AVX2 (numpy 2.4's names; X86_V4 implies AVX512_SKX).
+NUMPY_ABOVE_AVX2 = ("X86_V4", "AVX512_SKX", "AVX512_ICL", "AVX512_SPR")
+
+
+def _kernels_after_entry_point(extra_env: dict[str, str]) -> tuple[str, bool]:
+    """torch's capability and whether numpy dispatches to AVX-512, in a child that imports the entry point."""
     import os
 
     env = {k: v for k, v in os.environ.items() if k not in PINNED and k != MODE_VARIABLE} | extra_env
-    code = "import synloc_exp.__main__, torch; print(torch.backends.cpu.get_cpu_capability())"
-    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+    code = (
+        "import synloc_exp.__main__, torch; from numpy._core._multiarray_umath import __cpu_features__ as f; "
+        f"print(torch.backends.cpu.get_cpu_capability(), any(f.get(n) for n in {NUMPY_ABOVE_AVX2!r}))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+    capability, numpy_avx512 = out.split()
+    return capability, numpy_avx512 == "True"
 
 
 @pytest.mark.skipif("avx2" not in cpu_flags(), reason="the CPU has no AVX2")
-def test_the_entry_point_pins_torch_to_avx2_before_it_loads():
-    assert _capability_after_entry_point({}).strip() == "AVX2"
-    native = _capability_after_entry_point({MODE_VARIABLE: "native"}).strip()
-    assert native == machine_tags()["machine.cpu_capability"]  # this test process runs unpinned
+def test_the_entry_point_pins_torch_and_numpy_to_avx2_before_they_load():
+    assert _kernels_after_entry_point({}) == ("AVX2", False)
+    capability, numpy_avx512 = _kernels_after_entry_point({MODE_VARIABLE: "native"})
+    assert capability == machine_tags()["machine.cpu_capability"]  # this test process runs unpinned
+    assert numpy_avx512 == ("avx512f" in cpu_flags() and "avx512bw" in cpu_flags())
 
 
 def test_machine_tags_name_the_cpu_and_the_kernels():

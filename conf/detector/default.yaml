@@ -14,6 +14,9 @@ epochs_by_domain:
   sahi_crops: 5
 epochs: ${.epochs_by_domain.${.train_domain}}
 batch_size: 16
+# Two intra-op threads while training and detecting, on any machine: the thread count changes the float
+# arithmetic (ATen's parallel reductions), so with it fixed a machine with more cores trains the same model.
+num_threads: 2
 
 published_weights: null  # no published weights for this size
 

@@ -1,6 +1,6 @@
 # The CPU demo recipe (the group default): RTMPose-t at 64x96 on the synthetic 960x540 frames, trained from
-# scratch on one core of the 2-core demo machine (the data loader takes the other). Training times, the
-# results per seed and the variants tried: docs/results.md.
+# scratch on the 2-core demo machine. Training times, the results per seed and the variants tried:
+# docs/results.md.
 defaults: [rtmpose_t, _self_]
 name: demo_rtmpose_t
 input_size: [64, 96]
@@ -8,9 +8,10 @@ input_size: [64, 96]
 # of the crop and gives 1.63 and 2.12 bins, 0.8 and 1.1 input pixels, at 64x96). The wider labels make
 # training runs of different seeds land close together.
 sigma: [3.27, 4.24]
-# One intra-op thread keeps the float arithmetic, and so the trained model, the same from run to run; a
-# different thread count trains a different model.
-num_threads: 1
+# Two intra-op threads while training and localizing, on any machine (the count changes the float arithmetic, so
+# a fixed one trains the same model wherever it runs). Two are 1.5x faster than one on the idle 2-core machine
+# (docs/results.md section 10), and about 10x slower when another heavy job shares those cores.
+num_threads: 2
 # The keypoint is the mean bin of the trained distribution rather than its best bin (RTMPose, paper scale):
 # at these small inputs a bin is half an input pixel.
 inference:

@@ -7,7 +7,7 @@ sigma: null              # SimCC label sigma (x, y) in bins; null: mmpose's valu
 init_checkpoint: null    # a local mmpose RTMPose checkpoint (.pth) to start from; nothing is downloaded
 published_weights: null  # the published weights `scale=paper` starts from (a name in orchestration/weights.py)
 init_input_size: null    # that checkpoint's input (w, h) when it differs from input_size
-num_threads: null        # torch intra-op threads while training / testing; null: torch's default
+num_threads: null        # torch intra-op threads while training, testing and localizing; null: torch's default
 monitor: val/world_err_median
 monitor_mode: min
 early_stopping:            # stop after `patience` validation rounds without `monitor` improving; null: off

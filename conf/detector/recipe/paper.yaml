@@ -5,6 +5,7 @@ train_domain: sahi_crops   # sahi_crops: the fixed SAHI-grid windows of each fra
 input_size: 1280           # letterbox side, a multiple of 32
 epochs: 20
 batch_size: 16
+num_threads: null          # torch intra-op threads while training, testing and detecting; null: torch's default
 monitor: val/AP
 monitor_mode: max
 early_stopping:            # stop after `patience` validation rounds without `monitor` improving; null: off

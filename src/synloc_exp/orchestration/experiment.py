@@ -43,7 +43,7 @@ from synloc_exp.orchestration.stages import StageCache, StageResult, is_global_z
 from synloc_exp.orchestration.tracking import DESCRIPTION_TAG
 from synloc_exp.orchestration.validation import ConfigError
 from synloc_exp.reporting.experiment_report import log_experiment
-from synloc_exp.training.trainer import CHECKPOINT_DIR, OUTCOME, outcome_metrics
+from synloc_exp.training.trainer import CHECKPOINT_DIR, OUTCOME, outcome_metrics, torch_threads
 
 log = logging.getLogger(__name__)
 
@@ -137,7 +137,9 @@ def detect_stage(
 ) -> StageResult:
     def build(folder: Path):
         localizer = build_localizer(cfg, detector["checkpoint"] if detector else None)
-        detections = localizer.run_detection(open_split(cfg, split, root))
+        # At the detector's thread count, as it trained (part of its key): the same boxes on any core count.
+        with torch_threads(cfg.detector.get("num_threads") if detector else None):
+            detections = localizer.run_detection(open_split(cfg, split, root))
         out = write_json(folder / f"detections_{split}.json", detections)
         return {"detections": out}, localizer.stats.detection_summary()
 
@@ -149,7 +151,8 @@ def localize_stage(
 ) -> StageResult:
     def build(folder: Path):
         localizer = build_localizer(cfg, None, pose["checkpoint"] if pose else None)
-        results = localizer.run_localization(open_split(cfg, split, root), read_json(detections["detections"]))
+        with torch_threads(cfg.pose.get("num_threads") if pose else None):
+            results = localizer.run_localization(open_split(cfg, split, root), read_json(detections["detections"]))
         out = write_json(folder / f"predictions_{split}.json", results)
         return {"predictions": out}, localizer.stats.localization_summary()
 

@@ -197,6 +197,7 @@ RULES: dict[str, Check] = {
     "detector.input_size": integer(1, multiple_of=32),
     "detector.epochs": POSITIVE_INT,
     "detector.batch_size": POSITIVE_INT,
+    "detector.num_threads": POSITIVE_INT | NULL,
     "detector.trainer.max_epochs": POSITIVE_INT,
     "detector.inference.nms_iou_threshold": PROBABILITY,
     "detector.inference.max_detections": POSITIVE_INT,
