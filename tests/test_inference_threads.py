@@ -46,7 +46,7 @@ def test_detection_and_localization_run_at_the_models_thread_count(tmp_path: Pat
     cache = StageCache(tmp_path / "stages")
     model = StageResult("train", "k", tmp_path, {"checkpoint": tmp_path / "weights.pt"})
     before = torch.get_num_threads()
-    # 3 differs from the process' own count (at most the 2 cores), so a pass left at torch's setting fails.
+    # 3 is not this process' count on the 2-core machines the suite runs on, so a pass left at torch's setting fails.
     expected = threads or before
     detections = experiment.detect_stage(cfg, cache, "val", tmp_path, "f", model)
     experiment.localize_stage(cfg, cache, "val", tmp_path, "f", detections, model)
