@@ -3,9 +3,8 @@
 # [+experiment=A1,GT] (a sweep on the command line replaces the file's; Hydra refuses hydra.sweeper.params.seed=0,1).
 # Every seed trains its own detectors and pose model (the seed is in every training stage's key) and the
 # summary reports each arm's mean and spread over the seeds, and each claim's verdict per seed. At the demo
-# scale one seed is one `make ablations` (24 minutes on the AVX-512 machine of docs/results.md section 11,
-# about 44 on an AVX2-only one; seed 0's stages are reused from a finished `make ablations`), so it is
-# documented, not run by default.
+# scale one seed is one `make ablations` (seed 0's stages are reused from a finished one), so it is documented,
+# not run by default; its time and figures: docs/results.md section 11.
 hydra:
   mode: MULTIRUN
   sweep:

@@ -6,9 +6,9 @@ name: demo_rtmdet
 input_size: 320
 # Epochs per training domain. A frame gives 8 SAHI crops, each as costly as a whole letterboxed frame, so the
 # crop detector gets fewer epochs: 5 (750 steps of 16) against 20 full-frame ones (380 steps). Both were one
-# sixth longer (6 and 24) until the CPU kernels were pinned to AVX2 (issue 26), which costs an AVX-512 machine
-# 1.2-1.4x per step; with them the ablation took over its 45 minutes on AVX2-only CPUs. Stage times and AP50 per
-# crop epoch: docs/results.md.
+# sixth longer (6 and 24) until the CPU kernels were pinned to AVX2 (issue 26), which slows an AVX-512 machine's
+# steps; with them the ablation took over its 45 minutes on AVX2-only CPUs. Stage times, the pin's cost and AP50
+# per crop epoch: docs/results.md sections 10 and 11.
 epochs_by_domain:
   full: 20
   sahi_crops: 5

@@ -9,8 +9,8 @@ input_size: [64, 96]
 # training runs of different seeds land close together.
 sigma: [3.27, 4.24]
 # Two intra-op threads while training and localizing, on any machine (the count changes the float arithmetic, so
-# a fixed one trains the same model wherever it runs). Two are 1.5x faster than one on the idle 2-core machine
-# (docs/results.md section 11), and about 10x slower when another heavy job shares those cores.
+# a fixed one trains the same model wherever it runs). Two are faster than one on the idle 2-core machine and far
+# slower when another heavy job shares those cores (docs/results.md sections 2 and 11).
 num_threads: 2
 # The keypoint is the mean bin of the trained distribution rather than its best bin (RTMPose, paper scale):
 # at these small inputs a bin is half an input pixel.
